@@ -1,0 +1,20 @@
+"""Actors, critics, densities (and, later layers: the mixture and fixed controllers)."""
+from crail_torchrl.modules.actors import DeterministicActor, GlobalLogStdGaussian, StochasticActor, check_action_spec
+from crail_torchrl.modules.critics import ActionValueCritic, StateValueCritic
+from crail_torchrl.modules.densities import ACTION_EPS, squashed_normal_log_prob, squashed_normal_sample
+from crail_torchrl.modules.factory import ACTOR_KINDS, make_actor, make_critic
+
+__all__ = [
+    "ACTION_EPS",
+    "ACTOR_KINDS",
+    "ActionValueCritic",
+    "DeterministicActor",
+    "GlobalLogStdGaussian",
+    "StateValueCritic",
+    "StochasticActor",
+    "check_action_spec",
+    "make_actor",
+    "make_critic",
+    "squashed_normal_log_prob",
+    "squashed_normal_sample",
+]

@@ -1,0 +1,49 @@
+"""Builds any actor or critic from any of the paper's approximators."""
+from __future__ import annotations
+
+from torchrl.data import Bounded
+
+from crail_torchrl.modules.actors import DeterministicActor, StochasticActor
+from crail_torchrl.modules.critics import ActionValueCritic, StateValueCritic
+from crail_torchrl.networks import ApproximatorSpec, make_approximator
+
+__all__ = ["ACTOR_KINDS", "make_actor", "make_critic"]
+
+ACTOR_KINDS = ("stochastic", "deterministic")
+
+
+def make_actor(
+    preset: str | ApproximatorSpec, kind: str, obs_dim: int, action_spec: Bounded, **kwargs
+) -> StochasticActor | DeterministicActor:
+    """An actor whose policy network is ``preset``'s ``"pi"`` approximator.
+
+    Args:
+        preset: ``"NN"``, ``"RBF"``, ``"BASE"``, ``"WIDE"``, ``"DEEP"`` or an ``ApproximatorSpec``.
+        kind (str): ``"stochastic"`` (SAC, REINFORCE) or ``"deterministic"`` (DPG).
+        obs_dim (int): observation size.
+        action_spec (Bounded): the env's action spec, in [-1, 1].
+        **kwargs: passed to the actor (``init_log_std``, ``exploration_scale``, ``in_keys``).
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> from crail_torchrl.modules import make_actor
+        >>> actor = make_actor("RBF", "deterministic", 17, Bounded(-1.0, 1.0, (6,)), exploration_scale=0.2)
+        >>> actor.exploration_scale
+        0.2
+    """
+    if kind not in ACTOR_KINDS:
+        raise ValueError(f"Unknown actor kind {kind!r}; valid kinds: {list(ACTOR_KINDS)}.")
+    net = make_approximator(preset, "pi", obs_dim, action_spec.shape[-1])
+    cls = StochasticActor if kind == "stochastic" else DeterministicActor
+    return cls(net, action_spec, **kwargs)
+
+
+def make_critic(preset: str | ApproximatorSpec, role: str, obs_dim: int, action_dim: int | None = None):
+    """``V(x)`` (``role="V"``) or ``Q(x, u)`` (``role="Q"``, needs ``action_dim``) from ``preset``."""
+    if role == "V":
+        return StateValueCritic(make_approximator(preset, "V", obs_dim, 1))
+    if role == "Q":
+        if action_dim is None:
+            raise ValueError("role='Q' needs action_dim.")
+        return ActionValueCritic(make_approximator(preset, "Q", obs_dim + action_dim, 1))
+    raise ValueError(f"Unknown critic role {role!r}; valid roles: ['V', 'Q'].")
