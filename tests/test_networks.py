@@ -81,7 +81,7 @@ def test_rbf_gradients_reach_parameters():
     fixed = NormalizedRBF(4, 2, num_bases=8)
     fixed(torch.randn(16, 4)).sum().backward()
     assert fixed.linear.weight.grad.abs().sum() > 0
-    assert fixed.centers.grad is None
+    assert [n for n, _ in fixed.named_parameters()] == ["linear.weight"]
 
 
 def test_rbf_reset_from_data():

@@ -83,8 +83,15 @@ class NormalizedRBF(nn.Module):
         centers = low + u * (high - low)
         per_axis = num_bases ** (1.0 / in_features)
         scales = (per_axis / (high - low)).expand(num_bases, in_features).clone()
-        self.centers = nn.Parameter(centers, requires_grad=learn_centers)
-        self.scales = nn.Parameter(scales, requires_grad=learn_centers)
+        if learn_centers:
+            self.centers = nn.Parameter(centers)
+            self.scales = nn.Parameter(scales)
+        else:
+            # Buffers, not frozen parameters: torchrl's losses resample the
+            # parameters of expanded Q networks (num_qvalue_nets > 1), which
+            # would scramble fixed centres; buffers are copied as they are.
+            self.register_buffer("centers", centers)
+            self.register_buffer("scales", scales)
         self.linear = nn.Linear(num_bases, out_features, bias=False)
         # Outputs start at zero, like the paper's linear value functions.
         nn.init.zeros_(self.linear.weight)

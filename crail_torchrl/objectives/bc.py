@@ -1,0 +1,144 @@
+"""The behaviour-cloning term shared by every CRAIL loss (Eq. 5 and Eq. 16).
+
+    J_BC(phi_i, x) = KL(pi_bar(.|x) || pi_i(.|x))
+                   = E_{u ~ pi_bar(.|x)} [log pi_bar(u|x) - log pi_i(u|x)]
+
+It is estimated with actions drawn from the behaviour policy at replay
+states, with no extra environment interaction (Alg. 3 line 3, Alg. 4 line 5).
+Only ``log pi_i`` depends on the module's parameters, so the gradient is that
+of the cross-entropy ``-E[log pi_i(u|x)]``; ``log pi_bar`` only makes the
+reported value a KL.
+
+The targets come from one of two places:
+
+- a behaviour-policy module given to the loss (``behaviour_policy=``): any
+  TensorDict module that, under ``ExplorationType.RANDOM``, writes an
+  ``"action"`` and, ideally, its ``"action_log_prob"``, such as
+  :class:`~crail_torchrl.modules.MixtureActor`. The loss samples from it.
+- precomputed targets under ``tensor_keys.bc_action`` (and optionally
+  ``tensor_keys.bc_log_prob``) in the batch, for a behaviour policy of your
+  own, a demonstrator say.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from crail_torchrl.modules.densities import ACTION_EPS, squashed_normal_log_prob
+
+__all__ = ["BehaviourCloningMixin", "actor_log_density", "check_coef"]
+
+
+def check_coef(name: str, value: float) -> float:
+    """Checks that a coefficient (``bc_coef`` = eta, ``beta``) is a finite number >= 0."""
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.") from None
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.")
+    return value
+
+
+def actor_log_density(actor, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+    """``log pi(u|x)`` of ``actor`` at ``action``.
+
+    ``action`` may carry extra leading sample dimensions ``[K, *batch, d]``;
+    the actor runs once on the states of ``tensordict`` (batch ``[*batch]``).
+    Our actors expose ``dist_params``; any other ``ProbabilisticActor`` is
+    evaluated through ``get_dist(...).log_prob`` with the action clamped
+    strictly inside (-1, 1).
+    """
+    if hasattr(actor, "dist_params"):
+        loc, scale = actor.dist_params(tensordict)
+        return squashed_normal_log_prob(loc, scale, action)
+    dist = actor.get_dist(tensordict)
+    return dist.log_prob(action.clamp(-1 + ACTION_EPS, 1 - ACTION_EPS))
+
+
+class BehaviourCloningMixin:
+    """Adds the BC term to a ``LossModule``; the one place it is implemented.
+
+    A loss that mixes this in calls :meth:`_init_bc` in its constructor and
+    :meth:`bc_term` in its forward, and declares ``bc_action`` and
+    ``bc_log_prob`` in its ``_AcceptedKeys``.
+    """
+
+    def _init_bc(self, bc_coef: float, behaviour_policy: TensorDictModuleBase | None, bc_num_samples: int) -> None:
+        self.bc_coef = bc_coef
+        if int(bc_num_samples) < 1:
+            raise ValueError(f"bc_num_samples must be an integer >= 1, got {bc_num_samples!r}.")
+        self.bc_num_samples = int(bc_num_samples)
+        self.set_behaviour_policy(behaviour_policy)
+
+    @property
+    def bc_coef(self) -> float:
+        """eta in Eq. 6 and Eq. 17, >= 0."""
+        return self._bc_coef
+
+    @bc_coef.setter
+    def bc_coef(self, value: float) -> None:
+        self._bc_coef = check_coef("bc_coef", value)
+
+    @property
+    def behaviour_policy(self):
+        """The module the BC targets are sampled from (``None``: read them from the batch)."""
+        return self.__dict__.get("_behaviour_policy")
+
+    def set_behaviour_policy(self, module: TensorDictModuleBase | None) -> None:
+        """Sets the behaviour policy the BC targets are sampled from.
+
+        It is kept out of the ``nn.Module`` registry: it holds the other
+        modules' parameters, which this loss must neither own nor train.
+        """
+        self.__dict__["_behaviour_policy"] = module
+
+    def _bc_targets(self, states: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Actions ``[K, *batch, d]`` from the behaviour policy and their log-probs ``[K, *batch]``."""
+        keys = self.tensor_keys
+        policy = self.behaviour_policy
+        if policy is not None:
+            k = self.bc_num_samples
+            td = states.select(*policy.in_keys, strict=False)
+            td = td.unsqueeze(0).expand(k, *td.batch_size).clone()
+            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+                td = policy(td)
+            return td.get("action"), td.get("action_log_prob", None)
+        if keys.bc_action in states.keys(True):
+            action = states.get(keys.bc_action).unsqueeze(0)
+            log_prob = states.get(keys.bc_log_prob, None)
+            return action, (None if log_prob is None else log_prob.unsqueeze(0))
+        raise KeyError(
+            f"bc_coef={self.bc_coef} > 0 needs BC targets: give the loss a behaviour_policy, "
+            f"or put behaviour actions under {keys.bc_action!r} in the batch."
+        )
+
+    def bc_term(self, states: TensorDictBase, actor, actor_params) -> dict[str, torch.Tensor]:
+        """The weighted BC loss and its diagnostics.
+
+        Args:
+            states (TensorDictBase): replay states (batch ``[*batch]``).
+            actor: the module's actor (stateless copy inside the loss).
+            actor_params (TensorDictParams): the parameters to evaluate it with.
+
+        Returns:
+            a dict with ``"loss_bc"`` = ``bc_coef * KL`` (or ``bc_coef *``
+            cross-entropy when the behaviour log-probs are unknown),
+            ``"bc_cross_entropy"`` and, when known, ``"bc_kl"``.
+        """
+        action, behaviour_log_prob = self._bc_targets(states)
+        with actor_params.to_module(actor, preserve_module_state=False):
+            log_prob = actor_log_density(actor, states, action.detach())
+        cross_entropy = -log_prob.mean()
+        out = {"bc_cross_entropy": cross_entropy.detach()}
+        if behaviour_log_prob is not None:
+            kl = behaviour_log_prob.detach().mean() + cross_entropy
+            out["bc_kl"] = kl.detach()
+        else:
+            kl = cross_entropy
+        out["loss_bc"] = self.bc_coef * kl
+        return out

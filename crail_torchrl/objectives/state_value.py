@@ -1,0 +1,35 @@
+"""A TensorDict module that reads a loss's current V_i(x), for the mixture weights (Eq. 2)."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+__all__ = ["LossStateValue"]
+
+
+class LossStateValue(TensorDictModuleBase):
+    """Writes ``"state_value"`` = ``loss.state_value(td)``, evaluated with the loss's own parameters.
+
+    The mixture must read V_i from the parameters the loss trains: torchrl's
+    ``SACLoss`` clones its Q networks, so the module a user passed in is not
+    the one trained. Each CRAIL loss defines ``state_value``; this wrapper
+    makes it a TensorDict module without registering the loss as a child
+    (its parameters stay owned by the loss).
+
+    Args:
+        loss: a loss with a ``state_value(tensordict) -> Tensor[*batch, 1]`` method.
+        in_keys (list): the keys ``state_value`` reads.
+        out_key (str): where to write. Defaults to ``"state_value"``.
+    """
+
+    def __init__(self, loss, in_keys, out_key: str = "state_value"):
+        super().__init__()
+        self.__dict__["loss"] = loss
+        self.in_keys = list(in_keys)
+        self.out_keys = [out_key]
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_keys[0], self.loss.state_value(tensordict))
+        return tensordict

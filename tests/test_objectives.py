@@ -1,0 +1,354 @@
+"""The three CRAIL losses, checked against torchrl and against hand computations."""
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.objectives import DDPGLoss, SACLoss
+
+from crail_torchrl.modules import StochasticActor, make_actor, make_critic
+from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
+
+OBS, ACT, N = 5, 3, 32
+SPEC = Bounded(-1.0, 1.0, (ACT,))
+
+
+def transitions(n=N, obs=OBS, spec=SPEC, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": torch.randn(n, obs, generator=g),
+            "action": torch.rand(n, spec.shape[-1], generator=g) * 2 - 1,
+            ("next", "observation"): torch.randn(n, obs, generator=g),
+            ("next", "reward"): torch.randn(n, 1, generator=g),
+            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        [n],
+    )
+
+
+def _loss_terms_and_grads(loss, data, seed=1):
+    torch.manual_seed(seed)
+    out = loss(data.clone())
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    params = [p for p in loss.parameters() if p.requires_grad]
+    grads = torch.autograd.grad(total, params, allow_unused=True)
+    terms = {k: v.detach() for k, v in out.items() if k.startswith("loss_") and k != "loss_bc"}
+    return terms, grads, out
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+@pytest.mark.parametrize("preset", ["NN", "RBF"])
+def test_sac_bc0_equals_torchrl_sac(version, preset):
+    actor = make_actor(preset, "stochastic", OBS, SPEC)
+    q = make_critic(preset, "Q", OBS, ACT)
+    v = make_critic(preset, "V", OBS) if version == "v1" else None
+    data = transitions()
+    torch.manual_seed(5)
+    ours = SACBCLoss(actor, q, v, bc_coef=0.0)
+    torch.manual_seed(5)
+    ref = SACLoss(actor, q, v)
+    t_ours, g_ours, out = _loss_terms_and_grads(ours, data)
+    t_ref, g_ref, _ = _loss_terms_and_grads(ref, data)
+    assert t_ours.keys() == t_ref.keys()
+    for k in t_ref:
+        torch.testing.assert_close(t_ours[k], t_ref[k], rtol=0, atol=0)
+    assert len(g_ours) == len(g_ref)
+    for a, b in zip(g_ours, g_ref):
+        if a is None or b is None:
+            assert a is None and b is None
+        else:
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert out["loss_bc"].item() == 0.0
+
+
+def test_ddpg_bc0_equals_torchrl_ddpg():
+    actor = make_actor("NN", "deterministic", OBS, SPEC)
+    q = make_critic("NN", "Q", OBS, ACT)
+    data = transitions()
+    ours, ref = DDPGBCLoss(actor, q, bc_coef=0.0), DDPGLoss(actor, q)
+    t_ours, g_ours, _ = _loss_terms_and_grads(ours, data)
+    t_ref, g_ref, _ = _loss_terms_and_grads(ref, data)
+    for k in t_ref:
+        torch.testing.assert_close(t_ours[k], t_ref[k], rtol=0, atol=0)
+    for a, b in zip(g_ours, g_ref):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def _constant_gaussian_actor(loc, log_std):
+    """A StochasticActor whose pre-tanh mean is ``loc`` at every state."""
+    net = nn.Linear(OBS, ACT)
+    with torch.no_grad():
+        net.weight.zero_()
+        net.bias.copy_(torch.as_tensor(loc))
+    actor = StochasticActor(net, SPEC)
+    with torch.no_grad():
+        actor.module[0].module.log_std.copy_(torch.as_tensor(log_std))
+    return actor
+
+
+def _gaussian_kl(mu1, s1, mu2, s2):
+    return (torch.log(s2 / s1) + (s1**2 + (mu1 - mu2) ** 2) / (2 * s2**2) - 0.5).sum()
+
+
+def test_sampled_kl_matches_closed_form():
+    # KL is invariant under the bijection tanh, so KL(tanh N1 || tanh N2) = KL(N1 || N2).
+    mu1, ls1 = torch.tensor([0.3, -0.5, 0.0]), torch.tensor([-0.5, 0.0, -1.0])
+    mu2, ls2 = torch.tensor([-0.2, 0.1, 0.4]), torch.tensor([0.1, -0.3, -0.7])
+    behaviour = _constant_gaussian_actor(mu1, ls1)
+    actor = _constant_gaussian_actor(mu2, ls2)
+    loss = SACBCLoss(actor, make_critic("RBF", "Q", OBS, ACT), bc_coef=2.0, behaviour_policy=behaviour, bc_num_samples=4)
+    data = transitions(n=5000)
+    out = loss(data)
+    exact = _gaussian_kl(mu1, ls1.exp(), mu2, ls2.exp())
+    # per-sample spread of log p1 - log p2, for a standard error of the estimate
+    u = torch.tanh(mu1 + ls1.exp() * torch.randn(20000, ACT))
+    from crail_torchrl.modules import squashed_normal_log_prob as lp
+
+    diff = lp(mu1, ls1.exp(), u) - lp(mu2, ls2.exp(), u)
+    se = diff.std() / math.sqrt(5000 * 4)
+    assert abs(out["bc_kl"] - exact) < 4 * se, (out["bc_kl"], exact, se)
+    assert abs(out["bc_kl"] - exact) / exact < 0.03
+    torch.testing.assert_close(out["loss_bc"], 2.0 * out["bc_kl"])
+    # the gradient w.r.t. pi_i's mean: d KL / d mu2 = (mu2 - mu1) / s2^2 (times bc_coef)
+    loss.zero_grad()
+    out["loss_bc"].backward()
+    bias_grad = loss.actor_network_params["module", "0", "module", "net", "bias"].grad
+    expected = 2.0 * (mu2 - mu1) / ls2.exp() ** 2
+    torch.testing.assert_close(bias_grad, expected, atol=0.05 * expected.abs().max().item(), rtol=0.05)
+
+
+def test_bc_targets_from_the_batch_and_set_keys():
+    # an NN actor: its mean is not 0, so +-0.5 have different densities
+    loss = DDPGBCLoss(make_actor("NN", "deterministic", OBS, SPEC), make_critic("RBF", "Q", OBS, ACT), bc_coef=1.0)
+    data = transitions()
+    data["bc_action"] = torch.full((N, ACT), 0.5)
+    a = loss(data.clone())["loss_bc"]
+    # renaming the key: the old key is ignored, the new one is read
+    loss.set_keys(bc_action="demo_action", bc_log_prob="demo_log_prob")
+    with pytest.raises(KeyError, match="demo_action"):
+        loss(data.clone())
+    data["demo_action"] = torch.full((N, ACT), -0.5)
+    data["demo_log_prob"] = torch.zeros(N)
+    out = loss(data.clone())
+    assert not torch.allclose(out["loss_bc"], a)
+    torch.testing.assert_close(out["bc_kl"], out["bc_cross_entropy"])  # log pi_bar = 0 here
+    data["demo_action"] = torch.full((N, ACT), 0.5)
+    torch.testing.assert_close(loss(data.clone())["bc_cross_entropy"], a)
+
+
+def test_bc_gradient_reaches_only_the_actor():
+    behaviour = make_actor("NN", "stochastic", OBS, SPEC)
+    actor = make_actor("NN", "stochastic", OBS, SPEC)
+    loss = SACBCLoss(actor, make_critic("NN", "Q", OBS, ACT), make_critic("NN", "V", OBS), bc_coef=1.0, behaviour_policy=behaviour)
+    # the behaviour policy is not owned by the loss
+    assert not any(p is q for p in loss.parameters() for q in behaviour.parameters())
+    out = loss(transitions())
+    out["loss_bc"].backward()
+    for name, p in loss.named_parameters():
+        has_grad = p.grad is not None and p.grad.abs().sum() > 0
+        assert has_grad == name.startswith("actor_network_params"), name
+    assert all(p.grad is None for p in behaviour.parameters())
+
+
+def test_ddpg_state_value_is_q_of_pi():
+    actor = make_actor("NN", "deterministic", OBS, SPEC)
+    q = make_critic("NN", "Q", OBS, ACT)
+    loss = DDPGBCLoss(actor, q)
+    data = transitions()
+    expected = q(actor(data.select("observation").clone()))["state_action_value"]
+    torch.testing.assert_close(loss.state_value(data), expected)
+    td = loss.state_value_network()(data.select("observation").clone())
+    torch.testing.assert_close(td["state_value"], expected)
+
+
+def test_sac_state_value_reads_the_trained_parameters():
+    actor = make_actor("RBF", "stochastic", OBS, SPEC)
+    v = make_critic("RBF", "V", OBS)
+    loss = SACBCLoss(actor, make_critic("RBF", "Q", OBS, ACT), v)
+    with torch.no_grad():
+        for p in loss.value_network_params.values(True, True):
+            p.fill_(0.7)
+    torch.testing.assert_close(loss.state_value(transitions()), torch.full((N, 1), 0.7))
+    # v2: a finite estimate from the Q networks
+    loss2 = SACBCLoss(actor, make_critic("NN", "Q", OBS, ACT))
+    assert torch.isfinite(loss2.state_value(transitions())).all()
+
+
+@pytest.mark.parametrize("cls", ["sac", "ddpg", "reinforce"])
+def test_negative_bc_coef_is_an_error(cls):
+    with pytest.raises(ValueError, match=r"bc_coef must be a finite number >= 0, got -0.1"):
+        _make(cls, bc_coef=-0.1)
+    loss = _make(cls, bc_coef=0.5)
+    with pytest.raises(ValueError, match="bc_coef"):
+        loss.bc_coef = float("nan")
+    assert loss.bc_coef == 0.5
+
+
+def _make(cls, **kw):
+    if cls == "sac":
+        return SACBCLoss(make_actor("RBF", "stochastic", OBS, SPEC), make_critic("RBF", "Q", OBS, ACT), **kw)
+    if cls == "ddpg":
+        return DDPGBCLoss(make_actor("RBF", "deterministic", OBS, SPEC), make_critic("RBF", "Q", OBS, ACT), **kw)
+    return ISReinforceLoss(make_actor("RBF", "stochastic", OBS, SPEC), make_critic("RBF", "V", OBS), **kw)
+
+
+# ---------------------------------------------------------------- REINFORCE
+
+
+def _linear_1d_actor(w, b, log_std):
+    spec = Bounded(-1.0, 1.0, (1,))
+    net = nn.Linear(1, 1)
+    with torch.no_grad():
+        net.weight.fill_(w)
+        net.bias.fill_(b)
+    actor = StochasticActor(net, spec, init_log_std=log_std)
+    return actor
+
+
+def _const_value(c):
+    net = nn.Linear(1, 1)
+    with torch.no_grad():
+        net.weight.zero_()
+        net.bias.fill_(c)
+    return make_critic_from(net)
+
+
+def make_critic_from(net):
+    from crail_torchrl.modules import StateValueCritic
+
+    return StateValueCritic(net)
+
+
+def _sequences(x, u, log_mu, r, done=None):
+    B, T = len(x), len(x[0])
+    return TensorDict(
+        {
+            "observation": torch.tensor(x).reshape(B, T, 1),
+            "action": torch.tensor(u).reshape(B, T, 1),
+            "action_log_prob": torch.tensor(log_mu).reshape(B, T),
+            ("next", "reward"): torch.tensor(r).reshape(B, T, 1),
+            ("next", "done"): (torch.zeros(B, T, 1, dtype=torch.bool) if done is None else torch.tensor(done).reshape(B, T, 1)),
+        },
+        [B, T],
+    )
+
+
+def _hand_log_pi(w, b, s, x, u):
+    z = math.atanh(u)
+    loc = w * x + b
+    return -0.5 * ((z - loc) / s) ** 2 - math.log(s) - 0.5 * math.log(2 * math.pi) - math.log(1 - u * u)
+
+
+def _hand_grad_log_pi(w, b, s, x, u):
+    """d log pi / d (w, b, log_std) for the 1-d tanh-Gaussian."""
+    z, loc = math.atanh(u), w * x + b
+    d_loc = (z - loc) / s**2
+    return torch.tensor([d_loc * x, d_loc, ((z - loc) / s) ** 2 - 1])
+
+
+@pytest.mark.parametrize("baseline", ["none", "mean"])
+def test_reinforce_gradient_matches_eq3_by_hand(baseline):
+    w, b, log_std, gamma = 0.8, -0.1, -0.3, 0.9
+    s = math.exp(log_std)
+    x = [[0.5, -1.0], [1.5, 0.2]]
+    u = [[0.3, -0.6], [0.7, 0.1]]
+    log_mu = [[-0.2, -0.9], [0.4, -0.1]]
+    r = [[1.0, 2.0], [-0.5, 0.5]]
+    loss = ISReinforceLoss(_linear_1d_actor(w, b, log_std), _const_value(0.0), gamma=gamma, baseline=baseline)
+    out = loss(_sequences(x, u, log_mu, r))
+    params = loss.actor_network_params.flatten_keys()
+    names = ["module.0.module.net.weight", "module.0.module.net.bias", "module.0.module.log_std"]
+    grads = torch.autograd.grad(out["loss_actor"], [params[n] for n in names])
+    ours = torch.stack([g.reshape(()) for g in grads])
+
+    # Eq. 3 and Eq. 4 by hand
+    R = [r[k][0] + gamma * r[k][1] for k in range(2)]
+    rho = [math.exp(sum(_hand_log_pi(w, b, s, x[k][t], u[k][t]) - log_mu[k][t] for t in range(2))) for k in range(2)]
+    base = sum(rk * Rk for rk, Rk in zip(rho, R)) / sum(rho) if baseline == "mean" else 0.0
+    ascent = sum((R[k] - base) * rho[k] * sum(_hand_grad_log_pi(w, b, s, x[k][t], u[k][t]) for t in range(2)) for k in range(2)) / 2
+    torch.testing.assert_close(ours, -ascent.float(), rtol=1e-4, atol=1e-5)
+    log_rho = torch.tensor([math.log(p) for p in rho])
+    torch.testing.assert_close(out["log_rho_mean"], log_rho.mean(), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("weighting", ["multiple", "truncated", "self_normalized"])
+def test_eq7_value_targets_by_hand(weighting):
+    w, b, log_std, gamma, C, V = 0.5, 0.2, 0.0, 0.8, 1.5, 0.3
+    s = math.exp(log_std)
+    x = [[0.1, -0.4, 0.9], [0.3, 0.3, -0.2]]
+    u = [[0.2, -0.5, 0.4], [-0.1, 0.6, 0.0]]
+    log_mu = [[-0.5, 0.1, -0.7], [-0.3, -0.2, 0.2]]
+    r = [[1.0, -1.0, 2.0], [0.5, 0.5, 0.5]]
+    loss = ISReinforceLoss(_linear_1d_actor(w, b, log_std), _const_value(V), gamma=gamma, weighting=weighting, truncation=C)
+    out = loss(_sequences(x, u, log_mu, r))
+    T = 3
+    rho_tail = [[math.exp(sum(_hand_log_pi(w, b, s, x[k][t2], u[k][t2]) - log_mu[k][t2] for t2 in range(t, T))) for t in range(T)] for k in range(2)]
+    G = [[sum(gamma ** (t2 - t) * r[k][t2] for t2 in range(t, T)) for t in range(T)] for k in range(2)]
+    if weighting == "truncated":
+        rho_tail = [[min(p, C) for p in row] for row in rho_tail]
+    if weighting == "self_normalized":
+        rho_tail = [[rho_tail[k][t] * 2 / (rho_tail[0][t] + rho_tail[1][t]) for t in range(T)] for k in range(2)]
+    Y = [[rho_tail[k][t] * G[k][t] for t in range(T)] for k in range(2)]
+    expected = 0.5 * sum((V - Y[k][t]) ** 2 for k in range(2) for t in range(T)) / 6
+    assert out["loss_value"].item() == pytest.approx(expected, rel=1e-4)
+
+
+def test_reinforce_masks_steps_after_done():
+    loss = ISReinforceLoss(_linear_1d_actor(0.5, 0.0, 0.0), _const_value(0.0), gamma=0.9)
+    x, u, lm = [[0.1, 0.2, 0.3]], [[0.1, 0.2, 0.3]], [[0.0, 0.0, 0.0]]
+    a = loss(_sequences(x, u, lm, [[1.0, 2.0, 3.0]], done=[[False, True, False]]))
+    b = loss(_sequences(x, u, lm, [[1.0, 2.0, -50.0]], done=[[False, True, False]]))
+    for k in ("loss_actor", "loss_value", "return_mean"):
+        torch.testing.assert_close(a[k], b[k])
+    assert a["return_mean"].item() == pytest.approx(1.0 + 0.9 * 2.0)
+
+
+@pytest.mark.parametrize("weighting", ["multiple", "truncated", "self_normalized"])
+@pytest.mark.parametrize("extreme", [-1e4, 1e4])
+def test_ratio_finite_for_extreme_log_densities(weighting, extreme):
+    actor = make_actor("NN", "stochastic", OBS, SPEC)
+    loss = ISReinforceLoss(actor, make_critic("NN", "V", OBS), weighting=weighting, bc_coef=0.1, behaviour_policy=actor)
+    B, T = 4, 300
+    data = TensorDict(
+        {
+            "observation": torch.randn(B, T, OBS),
+            "action": torch.ones(B, T, ACT),  # at the bound
+            "action_log_prob": torch.full((B, T), extreme),
+            ("next", "reward"): torch.randn(B, T, 1),
+            ("next", "done"): torch.zeros(B, T, 1, dtype=torch.bool),
+        },
+        [B, T],
+    )
+    out = loss(data)
+    for k, v in out.items():
+        assert torch.isfinite(v).all(), k
+    total = out["loss_actor"] + out["loss_value"] + out["loss_bc"]
+    total.backward()
+    assert all(torch.isfinite(p.grad).all() for p in loss.parameters() if p.grad is not None)
+
+
+def test_reinforce_set_keys_flow_through():
+    loss = ISReinforceLoss(_linear_1d_actor(0.5, 0.0, 0.0), _const_value(0.0))
+    data = _sequences([[0.1, 0.2]], [[0.1, 0.2]], [[0.0, 0.0]], [[1.0, 2.0]])
+    ref = loss(data.clone())
+    renamed = data.clone()
+    renamed.rename_key_("action_log_prob", "mu_log_prob")
+    renamed.rename_key_(("next", "reward"), ("next", "r"))
+    renamed["action_log_prob"] = torch.full((1, 2), 5.0)  # a decoy under the old name
+    loss.set_keys(behaviour_log_prob="mu_log_prob", reward="r")
+    out = loss(renamed)
+    for k in ("loss_actor", "loss_value", "log_rho_mean"):
+        torch.testing.assert_close(out[k], ref[k])
+
+
+def test_reinforce_input_errors():
+    with pytest.raises(ValueError, match="valid weightings"):
+        _make("reinforce", weighting="clipped")
+    with pytest.raises(ValueError, match="valid baselines"):
+        _make("reinforce", baseline="learned")
+    with pytest.raises(ValueError, match=r"\[B, T\]"):
+        _make("reinforce")(transitions())
