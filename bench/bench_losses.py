@@ -1,0 +1,123 @@
+"""Time one update of each CRAIL loss against torchrl's own SACLoss / DDPGLoss.
+
+One update = forward, backward of the summed ``loss_*`` terms, one Adam step.
+Ours and torchrl's run on identical networks and the same batch, interleaved
+in one process, so machine noise hits both; we print medians and the ratio.
+
+    python bench/bench_losses.py --batch 256 --reps 50
+
+Target (issue 3): SACBCLoss at bc_coef=0 costs <= 1.05x torchrl's SACLoss.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import time
+import warnings
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.objectives import DDPGLoss, SACLoss
+
+from crail_torchrl.modules import make_actor, make_critic
+from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
+
+warnings.filterwarnings("ignore")
+
+OBS, ACT = 17, 6  # HalfCheetah
+SPEC = Bounded(-1.0, 1.0, (ACT,))
+
+
+def batch(n: int) -> TensorDict:
+    return TensorDict(
+        {
+            "observation": torch.randn(n, OBS),
+            "action": torch.rand(n, ACT) * 2 - 1,
+            "action_log_prob": torch.randn(n),
+            ("next", "observation"): torch.randn(n, OBS),
+            ("next", "reward"): torch.randn(n, 1),
+            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        [n],
+    )
+
+
+def make_update(loss):
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
+
+    def update(data):
+        out = loss(data)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+
+    return update
+
+
+def time_pair(fns: dict, data, reps: int, warmup: int = 5) -> dict:
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn(data.clone())
+    times = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, fn in fns.items():  # interleaved
+            d = data.clone()
+            t0 = time.perf_counter()
+            fn(d)
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) * 1e3 for k, v in times.items()}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=256, help="transitions per update")
+    parser.add_argument("--reps", type=int, default=50, help="timed updates per loss")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    data = batch(args.batch)
+    rows = []
+    for preset in ("NN", "RBF"):
+        actor = make_actor(preset, "stochastic", OBS, SPEC)
+        q, v = make_critic(preset, "Q", OBS, ACT), make_critic(preset, "V", OBS)
+        behaviour = make_actor(preset, "stochastic", OBS, SPEC)
+        for version, vnet in (("v1", v), ("v2", None)):
+            nets = lambda: (copy.deepcopy(actor), copy.deepcopy(q), copy.deepcopy(vnet))  # noqa: E731
+            fns = {
+                "torchrl": make_update(SACLoss(*nets())),
+                "ours_bc0": make_update(SACBCLoss(*nets(), bc_coef=0.0)),
+                "ours_bc1": make_update(SACBCLoss(*nets(), bc_coef=1.0, behaviour_policy=behaviour)),
+            }
+            t = time_pair(fns, data, args.reps)
+            rows.append((f"SAC {version} {preset}", t["torchrl"], t["ours_bc0"], t["ours_bc1"]))
+        dactor = make_actor(preset, "deterministic", OBS, SPEC)
+        nets = lambda: (copy.deepcopy(dactor), copy.deepcopy(q))  # noqa: E731
+        fns = {
+            "torchrl": make_update(DDPGLoss(*nets())),
+            "ours_bc0": make_update(DDPGBCLoss(*nets(), bc_coef=0.0)),
+            "ours_bc1": make_update(DDPGBCLoss(*nets(), bc_coef=1.0, behaviour_policy=behaviour)),
+        }
+        t = time_pair(fns, data, args.reps)
+        rows.append((f"DDPG {preset}", t["torchrl"], t["ours_bc0"], t["ours_bc1"]))
+        # REINFORCE has no torchrl twin; the same number of transitions as [8, batch / 8] sequences
+        seq = batch(args.batch).reshape(8, -1)
+        fns = {
+            "ours_bc0": make_update(ISReinforceLoss(copy.deepcopy(actor), copy.deepcopy(v))),
+            "ours_bc1": make_update(ISReinforceLoss(copy.deepcopy(actor), copy.deepcopy(v), bc_coef=1.0, behaviour_policy=behaviour)),
+        }
+        t = time_pair(fns, seq, args.reps)
+        rows.append((f"ISReinforce {preset}", float("nan"), t["ours_bc0"], t["ours_bc1"]))
+
+    print(f"batch {args.batch}, {args.reps} interleaved reps, {args.threads} thread(s), torch {torch.__version__}")
+    print(f"{'loss':<18}{'torchrl ms':>11}{'ours bc=0':>11}{'ratio':>8}{'ours bc=1':>11}{'ratio':>8}")
+    for name, ref, bc0, bc1 in rows:
+        print(f"{name:<18}{ref:>11.2f}{bc0:>11.2f}{bc0 / ref:>8.3f}{bc1:>11.2f}{bc1 / ref:>8.3f}")
+
+
+if __name__ == "__main__":
+    main()
