@@ -1,8 +1,9 @@
-"""Actors, critics, densities (and, later layers: the mixture and fixed controllers)."""
+"""Actors, critics and their densities; fixed controllers (the CPG); the mixture behaviour policy."""
 from crail_torchrl.modules.actors import DeterministicActor, GlobalLogStdGaussian, StochasticActor, check_action_spec
 from crail_torchrl.modules.critics import ActionValueCritic, StateValueCritic
 from crail_torchrl.modules.densities import ACTION_EPS, squashed_normal_log_prob, squashed_normal_sample
 from crail_torchrl.modules.factory import ACTOR_KINDS, make_actor, make_critic
+from crail_torchrl.modules.mixture import MODES, MixtureActor
 
 __all__ = [
     "ACTION_EPS",
@@ -10,6 +11,8 @@ __all__ = [
     "ActionValueCritic",
     "DeterministicActor",
     "GlobalLogStdGaussian",
+    "MODES",
+    "MixtureActor",
     "StateValueCritic",
     "StochasticActor",
     "check_action_spec",

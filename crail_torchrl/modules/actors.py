@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.data import Bounded
+from torchrl.data import Bounded, Composite
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
@@ -76,7 +76,7 @@ class StochasticActor(ProbabilisticActor):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl.data import Bounded
+        >>> from torchrl.data import Bounded, Composite
         >>> from crail_torchrl.modules import StochasticActor
         >>> from crail_torchrl.networks import make_approximator
         >>> spec = Bounded(-1.0, 1.0, (6,))
@@ -149,7 +149,7 @@ class DeterministicActor(TensorDictModule):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl.data import Bounded
+        >>> from torchrl.data import Bounded, Composite
         >>> from crail_torchrl.modules import DeterministicActor
         >>> from crail_torchrl.networks import make_approximator
         >>> actor = DeterministicActor(make_approximator("NN", "pi", 17, 6), Bounded(-1.0, 1.0, (6,)))
@@ -170,7 +170,7 @@ class DeterministicActor(TensorDictModule):
         if not exploration_scale > 0:
             raise ValueError(f"exploration_scale must be > 0, got {exploration_scale!r}.")
         super().__init__(_SquashedMean(net), in_keys=list(in_keys), out_keys=["loc", "action"])
-        self.spec = action_spec
+        self.spec = Composite(action=action_spec)  # as a ProbabilisticActor's, what a Collector expects
         self.exploration_scale = float(exploration_scale)
 
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:

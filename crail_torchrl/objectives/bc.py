@@ -21,27 +21,15 @@ The targets come from one of two places:
 """
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from crail_torchrl.modules.densities import ACTION_EPS, squashed_normal_log_prob
+from crail_torchrl.utils import check_coef
 
 __all__ = ["BehaviourCloningMixin", "actor_log_density", "check_coef"]
-
-
-def check_coef(name: str, value: float) -> float:
-    """Checks that a coefficient (``bc_coef`` = eta, ``beta``) is a finite number >= 0."""
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.") from None
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.")
-    return value
 
 
 def actor_log_density(actor, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor:

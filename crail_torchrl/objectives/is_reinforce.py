@@ -10,7 +10,8 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from crail_torchrl.objectives.bc import BehaviourCloningMixin, actor_log_density, check_coef
+from crail_torchrl.objectives.bc import BehaviourCloningMixin, actor_log_density
+from crail_torchrl.utils import check_coef
 from crail_torchrl.objectives.state_value import LossStateValue
 
 __all__ = ["ISReinforceLoss", "WEIGHTINGS", "BASELINES"]

@@ -1,0 +1,260 @@
+"""The CRAIL behaviour policy: a mixture of the modules' policies (Eq. 1 and Eq. 2)."""
+from __future__ import annotations
+
+import copy
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs.transforms import TensorDictPrimer
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from crail_torchrl.modules.densities import squashed_normal_log_prob, squashed_normal_sample
+from crail_torchrl.utils import check_coef
+
+__all__ = ["MODES", "MixtureActor"]
+
+MODES = ("stepwise", "episodic")
+
+
+def _action_spec(actor) -> Bounded:
+    spec = getattr(actor, "spec", None)
+    if isinstance(spec, Composite):
+        spec = spec.get("action", None)
+    if spec is None:
+        raise ValueError(f"{type(actor).__name__} declares no action spec; every mixture component needs one.")
+    return spec
+
+
+class MixtureActor(TensorDictModuleBase):
+    r"""Acts with pi_bar(u|x) = sum_i alpha(i|x) pi_i(u|x), alpha = softmax(beta V_i(x)).
+
+    - **Weights** (Eq. 2): ``alpha(.|x) = softmax(beta * V(x))`` over the M
+      components, ``V_i`` read from each component's value module.
+    - **Acting.** Under ``ExplorationType.RANDOM`` (a ``Collector``'s
+      default) it samples a component ``i ~ alpha(.|x)`` and then
+      ``u ~ pi_i(.|x)``. Otherwise it takes the most probable component and
+      its deterministic action ``tanh(loc_i(x))``.
+    - **Modes.** ``"stepwise"`` (Alg. 1) reselects at every step.
+      ``"episodic"`` (Alg. 2) selects from ``alpha(.|x_0)`` where an episode
+      starts (``"is_init"``) and keeps that component for the whole episode,
+      across collector batches: the choice is carried in the tensordict
+      under ``component_key``; add :meth:`make_tensordict_primer` to the env.
+    - **Writes** ``"action"``; ``"action_log_prob"`` = log pi_bar(u|x) =
+      ``logsumexp_i(log alpha_i + log pi_i(u|x))`` (Eq. 1, in log space);
+      ``weights_key`` (alpha, ``[*batch, M]``); ``component_key`` (the chosen
+      index); ``"selected_log_prob"`` = log pi_selected(u|x), for CLIS's
+      truncated ratio.
+
+    Stateful components (fixed controllers with an internal state, such as
+    the CPG) advance their state at every step, selected or not.
+
+    Args:
+        actors (sequence): M >= 1 actors with ``dist_params(td) -> (loc, scale)``
+            (our ``StochasticActor``, ``DeterministicActor``, ``FixedPolicy``).
+        values (sequence): M TensorDict modules writing ``value_key`` (V_i(x));
+            for a learning module, its loss's ``state_value_network()``.
+
+    Keyword Args:
+        beta (float): the inverse temperature, >= 0. Defaults to 1.
+        mode (str): ``"stepwise"`` or ``"episodic"``. Defaults to ``"stepwise"``.
+        names (sequence of str, optional): component names, for logs.
+        value_key (str): what the value modules write. Defaults to ``"state_value"``.
+        component_key (str): defaults to ``"mixture_component"``.
+        weights_key (str): defaults to ``"mixture_weights"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from crail_torchrl.modules import MixtureActor, make_actor, make_critic
+        >>> spec = Bounded(-1.0, 1.0, (2,))
+        >>> actors = [make_actor("RBF", "stochastic", 3, spec), make_actor("NN", "deterministic", 3, spec)]
+        >>> values = [make_critic("RBF", "V", 3), make_critic("NN", "V", 3)]
+        >>> mixture = MixtureActor(actors, values, beta=0.0)
+        >>> td = mixture(TensorDict({"observation": torch.randn(4, 3)}, [4]))
+        >>> td["mixture_weights"][0]
+        tensor([0.5000, 0.5000])
+        >>> td["action_log_prob"].shape
+        torch.Size([4])
+    """
+
+    def __init__(
+        self,
+        actors: Sequence[TensorDictModuleBase],
+        values: Sequence[TensorDictModuleBase],
+        *,
+        beta: float = 1.0,
+        mode: str = "stepwise",
+        names: Sequence[str] | None = None,
+        value_key: str = "state_value",
+        component_key: str = "mixture_component",
+        weights_key: str = "mixture_weights",
+    ):
+        super().__init__()
+        actors, values = list(actors), list(values)
+        if len(actors) < 1:
+            raise ValueError("a mixture needs at least one component (M >= 1), got none.")
+        if len(values) != len(actors):
+            raise ValueError(f"got {len(actors)} actors but {len(values)} value modules; each component needs both.")
+        if mode not in MODES:
+            raise ValueError(f"Unknown mode {mode!r}; valid modes: {list(MODES)}.")
+        names = list(names) if names is not None else [f"module_{i}" for i in range(len(actors))]
+        if len(names) != len(actors) or len(set(names)) != len(names):
+            raise ValueError(f"names must be {len(actors)} distinct strings, got {names}.")
+        specs = [_action_spec(a) for a in actors]
+        for name, spec in zip(names[1:], specs[1:]):
+            if (
+                spec.shape != specs[0].shape
+                or not torch.equal(spec.space.low, specs[0].space.low)
+                or not torch.equal(spec.space.high, specs[0].space.high)
+            ):
+                raise ValueError(
+                    f"action specs disagree: {names[0]!r} has shape {tuple(specs[0].shape)} in "
+                    f"[{specs[0].space.low.min().item()}, {specs[0].space.high.max().item()}], {name!r} has shape "
+                    f"{tuple(spec.shape)} in [{spec.space.low.min().item()}, {spec.space.high.max().item()}]."
+                )
+        # beta lives in a one-element list that as_stepwise() views share
+        self.__dict__["_beta"] = [check_coef("beta", beta)]
+        # Kept out of the module registry: the components belong to their
+        # learning modules (and losses), not to the behaviour policy.
+        self.__dict__["actors"] = actors
+        self.__dict__["values"] = values
+        self.names = names
+        self.mode = mode
+        self.spec = Composite(action=specs[0])  # a Collector reads the policy's spec as a Composite
+        self.value_key = value_key
+        self.component_key = component_key
+        self.weights_key = weights_key
+        in_keys = []
+        for m in actors + values:
+            in_keys += [k for k in m.in_keys if k not in in_keys]
+        if mode == "episodic":
+            in_keys += [k for k in ("is_init", component_key) if k not in in_keys]
+        self.in_keys = in_keys
+        state_keys = [k for a in actors for k in getattr(a, "state_out_keys", [])]
+        self.out_keys = ["action", "action_log_prob", "selected_log_prob", weights_key, component_key, *state_keys]
+
+    @property
+    def num_components(self) -> int:
+        return len(self.actors)
+
+    @property
+    def beta(self) -> float:
+        """The inverse temperature of Eq. 2, >= 0."""
+        return self._beta[0]
+
+    @beta.setter
+    def beta(self, value: float) -> None:
+        self._beta[0] = check_coef("beta", value)
+
+    def as_stepwise(self) -> "MixtureActor":
+        """The same mixture (shared components and beta) in stepwise mode.
+
+        This is the BC target pi_bar(.|x) for the losses: sampling it at a
+        replay state must not reuse the component an episodic rollout stored.
+        """
+        if self.mode == "stepwise":
+            return self
+        view = copy.copy(self)
+        view.mode = "stepwise"
+        view.in_keys = [k for k in self.in_keys if k != self.component_key]
+        return view
+
+    @torch.no_grad()
+    def state_values(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """V_i(x) for every component, shape ``[*batch, M]``."""
+        out = []
+        for value in self.values:
+            td = value(tensordict.select(*value.in_keys, strict=False))
+            out.append(td.get(self.value_key).reshape(tensordict.batch_size))
+        return torch.stack(out, -1)
+
+    def log_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """log alpha(i|x) = log_softmax(beta * V(x)) (Eq. 2), shape ``[*batch, M]``."""
+        return torch.log_softmax(self.beta * self.state_values(tensordict), dim=-1)
+
+    @torch.no_grad()
+    def components_params(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every component's pre-tanh ``(loc, scale)``, each ``[M, *batch, d]``."""
+        locs, scales = [], []
+        for actor in self.actors:
+            loc, scale = actor.dist_params(tensordict)
+            locs.append(loc)
+            scales.append(torch.as_tensor(scale, dtype=loc.dtype, device=loc.device).expand_as(loc))
+        return torch.stack(locs), torch.stack(scales)
+
+    def log_prob(self, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        """log pi_bar(u|x) = logsumexp_i(log alpha_i(x) + log pi_i(u|x)) (Eq. 1), shape ``[*batch]``."""
+        log_alpha = self.log_weights(tensordict)
+        locs, scales = self.components_params(tensordict)
+        return torch.logsumexp(log_alpha.movedim(-1, 0) + squashed_normal_log_prob(locs, scales, action), dim=0)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        explore = exploration_type() == ExplorationType.RANDOM
+        log_alpha = self.log_weights(tensordict)  # [*B, M]
+        if explore:
+            choice = torch.distributions.Categorical(logits=log_alpha).sample()
+        else:
+            choice = log_alpha.argmax(-1)
+        if self.mode == "episodic":
+            choice = self._keep_episode_choice(tensordict, choice)
+        locs, scales = self.components_params(tensordict)  # [M, *B, d]
+        index = choice.unsqueeze(0).unsqueeze(-1).expand(1, *locs.shape[1:])
+        loc, scale = locs.gather(0, index).squeeze(0), scales.gather(0, index).squeeze(0)
+        action = squashed_normal_sample(loc, scale) if explore else torch.tanh(loc)
+        log_probs = squashed_normal_log_prob(locs, scales, action)  # [M, *B]
+        for actor in self.actors:
+            advance = getattr(actor, "advance_state", None)
+            if advance is not None:
+                advance(tensordict)
+        tensordict.set("action", action)
+        tensordict.set("action_log_prob", torch.logsumexp(log_alpha.movedim(-1, 0) + log_probs, dim=0))
+        tensordict.set("selected_log_prob", log_probs.gather(0, choice.unsqueeze(0)).squeeze(0))
+        tensordict.set(self.weights_key, log_alpha.exp())
+        tensordict.set(self.component_key, choice)
+        return tensordict
+
+    def _keep_episode_choice(self, tensordict: TensorDictBase, fresh: torch.Tensor) -> torch.Tensor:
+        is_init = tensordict.get("is_init", None)
+        if is_init is None:
+            raise KeyError("episodic mode needs 'is_init' in the tensordict: add torchrl's InitTracker to the env.")
+        is_init = is_init.reshape(fresh.shape)
+        previous = tensordict.get(self.component_key, None)
+        if previous is None:
+            if not is_init.all():
+                raise KeyError(
+                    f"episodic mode carries the chosen component under {self.component_key!r}, which is missing "
+                    f"from a step that does not start an episode: add mixture.make_tensordict_primer() to the env."
+                )
+            return fresh
+        previous = previous.reshape(fresh.shape).to(fresh.dtype)
+        return torch.where(is_init | (previous < 0), fresh, previous)
+
+    def make_tensordict_primer(self):
+        """The env transforms that carry the mixture's state across steps, or ``None``.
+
+        In episodic mode: the chosen component (reset to -1). For stateful
+        components (the CPG): their own primers. torchrl's
+        ``get_primers_from_module`` finds this method, so a ``Collector``
+        with ``auto_register_policy_transforms=True`` adds them itself.
+        (``env.rollout`` and ``Collector`` keep the policy's root outputs from
+        one step to the next, so the episodic choice survives without the
+        primer too; the primer declares it in the env's specs.)
+        """
+        from torchrl.envs.transforms import Compose
+
+        primers = []
+        if self.mode == "episodic":
+            spec = Composite({self.component_key: Unbounded(shape=(), dtype=torch.long)})
+            primers.append(TensorDictPrimer(spec, default_value=-1))
+        for actor in self.actors:
+            for sub in actor.modules():
+                if hasattr(sub, "make_tensordict_primer"):
+                    primers.append(sub.make_tensordict_primer())
+        if not primers:
+            return None
+        return primers[0] if len(primers) == 1 else Compose(*primers)

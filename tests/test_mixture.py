@@ -1,0 +1,172 @@
+"""MixtureActor (Eq. 1 and Eq. 2, Alg. 1 and Alg. 2)."""
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import Bounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from crail_torchrl.envs import make_env
+from crail_torchrl.modules import MixtureActor, StateValueCritic, make_actor, make_critic, squashed_normal_log_prob
+
+OBS, ACT = 4, 2
+SPEC = Bounded(-1.0, 1.0, (ACT,))
+
+
+def constant_value(c):
+    net = nn.Linear(OBS, 1)
+    with torch.no_grad():
+        net.weight.zero_()
+        net.bias.fill_(c)
+    return StateValueCritic(net)
+
+
+def three_components(values=(0.0, 1.0, 2.0)):
+    actors = [
+        make_actor("NN", "stochastic", OBS, SPEC),
+        make_actor("RBF", "deterministic", OBS, SPEC, exploration_scale=0.2),
+        make_actor("BASE", "stochastic", OBS, SPEC, init_log_std=-1.0),
+    ]
+    return actors, [constant_value(v) for v in values]
+
+
+def states(n):
+    return TensorDict({"observation": torch.randn(n, OBS)}, [n])
+
+
+def test_log_density_equals_brute_force_sum():
+    actors, values = three_components()
+    beta = 0.7
+    mixture = MixtureActor(actors, values, beta=beta)
+    with set_exploration_type(ExplorationType.RANDOM):
+        td = mixture(states(64))
+    alpha = torch.softmax(beta * torch.tensor([0.0, 1.0, 2.0]), 0)
+    density = sum(
+        alpha[i] * squashed_normal_log_prob(*a.dist_params(td), td["action"]).double().exp() for i, a in enumerate(actors)
+    )
+    torch.testing.assert_close(td["action_log_prob"].double(), density.log(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(td["mixture_weights"], alpha.expand(64, 3))
+    torch.testing.assert_close(mixture.log_prob(td, td["action"]), td["action_log_prob"])
+    selected = torch.stack([a.log_density(td, td["action"]) for a in actors])[td["mixture_component"], torch.arange(64)]
+    torch.testing.assert_close(td["selected_log_prob"], selected)
+
+
+def test_component_frequencies_match_alpha():
+    actors, values = three_components((0.0, 0.5, 1.5))
+    mixture = MixtureActor(actors, values, beta=1.0)
+    n = 20000
+    with set_exploration_type(ExplorationType.RANDOM):
+        td = mixture(states(n))
+    alpha = torch.softmax(torch.tensor([0.0, 0.5, 1.5]), 0)
+    freq = torch.bincount(td["mixture_component"], minlength=3).float() / n
+    # each frequency within 4 binomial standard errors of alpha_i
+    se = (alpha * (1 - alpha) / n).sqrt()
+    assert ((freq - alpha).abs() < 4 * se).all(), (freq, alpha)
+
+
+def test_beta_zero_is_uniform_and_negative_beta_is_an_error():
+    actors, values = three_components((0.0, 10.0, -5.0))
+    td = MixtureActor(actors, values, beta=0.0)(states(8))
+    torch.testing.assert_close(td["mixture_weights"], torch.full((8, 3), 1 / 3))
+    with pytest.raises(ValueError, match=r"beta must be a finite number >= 0, got -1.0"):
+        MixtureActor(actors, values, beta=-1.0)
+    mixture = MixtureActor(actors, values, beta=1.0)
+    with pytest.raises(ValueError, match="beta"):
+        mixture.beta = -0.5
+    assert mixture.beta == 1.0
+
+
+def test_deterministic_acting_takes_the_most_probable_component():
+    actors, values = three_components((0.0, 3.0, 1.0))
+    mixture = MixtureActor(actors, values, beta=1.0)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = mixture(states(16))
+    assert (td["mixture_component"] == 1).all()
+    loc, _ = actors[1].dist_params(td)
+    torch.testing.assert_close(td["action"], torch.tanh(loc))
+
+
+def test_action_specs_that_disagree_are_an_error():
+    other = make_actor("NN", "stochastic", OBS, Bounded(-1.0, 1.0, (ACT + 1,)))
+    with pytest.raises(ValueError, match="action specs disagree.*'b' has shape \\(3,\\)"):
+        MixtureActor([make_actor("NN", "stochastic", OBS, SPEC), other], [constant_value(0), constant_value(0)], names=["a", "b"])
+    with pytest.raises(ValueError, match="at least one component"):
+        MixtureActor([], [])
+    with pytest.raises(ValueError, match="valid modes"):
+        MixtureActor(*three_components(), mode="per-episode")
+
+
+def _collect(env, policy, frames_per_batch, total_frames):
+    collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames)
+    batches = [b.clone() for b in collector]
+    collector.shutdown()
+    return torch.cat(batches)
+
+
+@pytest.mark.parametrize("backend", ["gymnasium", "dm_control"])
+def test_mixture_runs_in_collector(backend):
+    env = make_env("hopper", backend, seed=0)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    spec = env.full_action_spec["action"]
+    actors = [make_actor("RBF", "stochastic", obs_dim, spec), make_actor("RBF", "deterministic", obs_dim, spec)]
+    mixture = MixtureActor(actors, [make_critic("RBF", "V", obs_dim), make_critic("NN", "V", obs_dim)], beta=1.0)
+    data = _collect(env, mixture, 20, 40)
+    assert data.shape == (40,)
+    assert spec.is_in(data["action"])
+    assert torch.isfinite(data["action_log_prob"]).all()
+    assert set(data["mixture_component"].tolist()) <= {0, 1}
+
+
+def test_episodic_mode_keeps_one_component_per_episode_across_batches():
+    torch.manual_seed(3)
+    base = make_env("halfcheetah", seed=0, max_episode_steps=7)
+    obs_dim = base.observation_spec["observation"].shape[-1]
+    spec = base.full_action_spec["action"]
+    actors = [make_actor("RBF", "stochastic", obs_dim, spec) for _ in range(3)]
+    mixture = MixtureActor(actors, [make_critic("RBF", "V", obs_dim) for _ in range(3)], beta=0.0, mode="episodic")
+    env = base.append_transform(mixture.make_tensordict_primer())
+    # 5 frames per batch, 7 steps per episode: episodes straddle batch boundaries
+    data = _collect(env, mixture, 5, 70)
+    traj = data["collector", "traj_ids"]
+    per_episode = {}
+    for t, c in zip(traj.tolist(), data["mixture_component"].tolist()):
+        per_episode.setdefault(t, set()).add(c)
+    assert len(per_episode) == 10
+    assert all(len(c) == 1 for c in per_episode.values()), per_episode
+    # it reselects at each reset: with uniform weights over 3, 10 episodes are not all alike
+    assert len({next(iter(c)) for c in per_episode.values()}) > 1
+
+
+def test_episodic_mode_errors():
+    env = make_env("hopper", seed=0, max_episode_steps=4)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    spec = env.full_action_spec["action"]
+    comps = [make_actor("RBF", "stochastic", obs_dim, spec) for _ in range(3)]
+    mixture = MixtureActor(comps, [make_critic("RBF", "V", obs_dim) for _ in range(3)], beta=0.0, mode="episodic")
+    # rollouts keep the policy's outputs from step to step: one component per episode
+    td = env.rollout(12, mixture, break_when_any_done=False)
+    comp = td["mixture_component"].reshape(3, 4)
+    assert (comp == comp[:, :1]).all()
+    # a step that starts no episode and carries no choice: a clear error
+    mid = TensorDict({"observation": torch.randn(2, obs_dim), "is_init": torch.zeros(2, 1, dtype=torch.bool)}, [2])
+    with pytest.raises(KeyError, match="make_tensordict_primer"):
+        mixture(mid)
+    with pytest.raises(KeyError, match="InitTracker"):
+        mixture(TensorDict({"observation": torch.randn(2, obs_dim)}, [2]))
+    # stepwise mixtures of stateless components need no primer
+    assert mixture.as_stepwise().make_tensordict_primer() is None
+
+
+def test_as_stepwise_shares_components_and_beta():
+    actors, values = three_components()
+    mixture = MixtureActor(actors, values, beta=0.3, mode="episodic")
+    view = mixture.as_stepwise()
+    assert view.mode == "stepwise" and mixture.mode == "episodic"
+    assert view.actors is mixture.actors
+    mixture.beta = 2.0
+    assert view.beta == 2.0
+    td = view(states(4))  # no is_init needed: it reselects at every step
+    assert td["action"].shape == (4, ACT)
