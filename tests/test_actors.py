@@ -118,3 +118,16 @@ def test_actors_drive_real_envs(backend):
             td = env.rollout(5, actor, break_when_any_done=False)
         assert torch.isfinite(td["action_log_prob"]).all()
         assert spec.is_in(td["action"])
+
+
+def test_log_probs_survive_the_collector():
+    from torchrl.collectors import Collector
+
+    env = make_env("hopper", seed=0)
+    obs_dim, spec = env.observation_spec["observation"].shape[-1], env.full_action_spec["action"]
+    for kind in ["stochastic", "deterministic"]:
+        actor = make_actor("RBF", kind, obs_dim, spec)
+        collector = Collector(env, actor, frames_per_batch=10, total_frames=10)
+        data = next(iter(collector))
+        collector.shutdown()
+        torch.testing.assert_close(data["action_log_prob"], actor.log_density(data, data["action"]), rtol=1e-4, atol=1e-3)

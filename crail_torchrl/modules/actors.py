@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.data import Bounded, Composite
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
@@ -76,7 +76,7 @@ class StochasticActor(ProbabilisticActor):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl.data import Bounded, Composite
+        >>> from torchrl.data import Bounded, Composite, Unbounded
         >>> from crail_torchrl.modules import StochasticActor
         >>> from crail_torchrl.networks import make_approximator
         >>> spec = Bounded(-1.0, 1.0, (6,))
@@ -119,13 +119,17 @@ class StochasticActor(ProbabilisticActor):
 
 
 class _SquashedMean(nn.Module):
-    def __init__(self, net: nn.Module):
+    """``(loc, tanh(loc), log density of the exploration law at tanh(loc))``."""
+
+    def __init__(self, net: nn.Module, exploration_scale: float):
         super().__init__()
         self.net = net
+        self.exploration_scale = exploration_scale
 
     def forward(self, *inputs):
         loc = self.net(*inputs)
-        return loc, torch.tanh(loc)
+        action = torch.tanh(loc)
+        return loc, action, squashed_normal_log_prob(loc.detach(), self.exploration_scale, action.detach())
 
 
 class DeterministicActor(TensorDictModule):
@@ -133,8 +137,9 @@ class DeterministicActor(TensorDictModule):
 
     It acts deterministically, as torchrl's ``DDPGLoss`` expects, unless the
     exploration type is explicitly ``RANDOM`` (as inside a ``Collector``):
-    then it samples ``tanh(mu(x) + exploration_scale * noise)`` and writes
-    its log-density. :meth:`log_density` is that exploration density, the one
+    then it samples ``tanh(mu(x) + exploration_scale * noise)``. In both
+    modes it writes ``"action_log_prob"``, the exploration density at the
+    action it took. :meth:`log_density` is that exploration density, the one
     the mixture and the BC term use for this module.
 
     Args:
@@ -149,7 +154,7 @@ class DeterministicActor(TensorDictModule):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl.data import Bounded, Composite
+        >>> from torchrl.data import Bounded, Composite, Unbounded
         >>> from crail_torchrl.modules import DeterministicActor
         >>> from crail_torchrl.networks import make_approximator
         >>> actor = DeterministicActor(make_approximator("NN", "pi", 17, 6), Bounded(-1.0, 1.0, (6,)))
@@ -169,22 +174,37 @@ class DeterministicActor(TensorDictModule):
         check_action_spec(action_spec)
         if not exploration_scale > 0:
             raise ValueError(f"exploration_scale must be > 0, got {exploration_scale!r}.")
-        super().__init__(_SquashedMean(net), in_keys=list(in_keys), out_keys=["loc", "action"])
-        self.spec = Composite(action=action_spec)  # as a ProbabilisticActor's, what a Collector expects
-        self.exploration_scale = float(exploration_scale)
+        super().__init__(
+            _SquashedMean(net, float(exploration_scale)), in_keys=list(in_keys), out_keys=["loc", "action", "action_log_prob"]
+        )
+        # a Composite, as a ProbabilisticActor's: what a Collector reads
+        self.spec = Composite(action=action_spec, action_log_prob=Unbounded(shape=action_spec.shape[:-1]))
+
+    @property
+    def exploration_scale(self) -> float:
+        """Pre-tanh standard deviation of the exploration density."""
+        return self.module.exploration_scale
+
+    @exploration_scale.setter
+    def exploration_scale(self, value: float) -> None:
+        if not value > 0:
+            raise ValueError(f"exploration_scale must be > 0, got {value!r}.")
+        self.module.exploration_scale = float(value)
 
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
         tensordict = super().forward(tensordict, *args, **kwargs)
+        # "action_log_prob" is written in every mode (as a ProbabilisticActor
+        # does), so that a Collector keeps it
         if exploration_type() == ExplorationType.RANDOM:
             loc = tensordict.get("loc")
             action = squashed_normal_sample(loc, self.exploration_scale)
             tensordict.set("action", action)
-            tensordict.set("action_log_prob", squashed_normal_log_prob(loc, self.exploration_scale, action))
+            tensordict.set("action_log_prob", squashed_normal_log_prob(loc.detach(), self.exploration_scale, action.detach()))
         return tensordict
 
     def dist_params(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, float]:
         """The pre-tanh ``(loc, exploration_scale)`` at the states of ``tensordict``."""
-        loc, _ = self.module(*(tensordict.get(k) for k in self.in_keys))
+        loc = self.module.net(*(tensordict.get(k) for k in self.in_keys))
         return loc, self.exploration_scale
 
     def log_density(self, tensordict: TensorDictBase, action: torch.Tensor | None = None) -> torch.Tensor:
