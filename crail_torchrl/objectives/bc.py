@@ -11,13 +11,14 @@ reported value a KL.
 
 The targets come from one of two places:
 
-- a behaviour-policy module given to the loss (``behaviour_policy=``): any
+- precomputed targets under ``tensor_keys.bc_action`` (and optionally
+  ``tensor_keys.bc_log_prob``) in the batch, for a behaviour policy of your
+  own, a demonstrator say, or to share one sample among several losses
+  (the CRAIL learner does). When present they are used;
+- otherwise a behaviour-policy module given to the loss (``behaviour_policy=``): any
   TensorDict module that, under ``ExplorationType.RANDOM``, writes an
   ``"action"`` and, ideally, its ``"action_log_prob"``, such as
   :class:`~crail_torchrl.modules.MixtureActor`. The loss samples from it.
-- precomputed targets under ``tensor_keys.bc_action`` (and optionally
-  ``tensor_keys.bc_log_prob``) in the batch, for a behaviour policy of your
-  own, a demonstrator say.
 """
 from __future__ import annotations
 
@@ -89,6 +90,10 @@ class BehaviourCloningMixin:
         """Actions ``[K, *batch, d]`` from the behaviour policy and their log-probs ``[K, *batch]``."""
         keys = self.tensor_keys
         policy = self.behaviour_policy
+        if keys.bc_action in states.keys(True):  # precomputed targets win over sampling
+            action = states.get(keys.bc_action).unsqueeze(0)
+            log_prob = states.get(keys.bc_log_prob, None)
+            return action, (None if log_prob is None else log_prob.unsqueeze(0))
         if policy is not None:
             k = self.bc_num_samples
             td = states.select(*policy.in_keys, strict=False)
@@ -96,10 +101,6 @@ class BehaviourCloningMixin:
             with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
                 td = policy(td)
             return td.get("action"), td.get("action_log_prob", None)
-        if keys.bc_action in states.keys(True):
-            action = states.get(keys.bc_action).unsqueeze(0)
-            log_prob = states.get(keys.bc_log_prob, None)
-            return action, (None if log_prob is None else log_prob.unsqueeze(0))
         raise KeyError(
             f"bc_coef={self.bc_coef} > 0 needs BC targets: give the loss a behaviour_policy, "
             f"or put behaviour actions under {keys.bc_action!r} in the batch."

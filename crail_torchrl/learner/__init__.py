@@ -1,0 +1,15 @@
+"""The CRAIL learner: modules, their mixture, and the update of all of them from one buffer."""
+from crail_torchrl.learner.buffers import make_replay_buffers
+from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, parse_module
+from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
+
+__all__ = [
+    "ALGORITHMS",
+    "CRAIL",
+    "DEFAULT_LR",
+    "LearningModule",
+    "NonFiniteLossError",
+    "PAPER_MODULES",
+    "make_replay_buffers",
+    "parse_module",
+]

@@ -1,0 +1,49 @@
+"""One replay storage D, two views of it: random transitions and sequences of length T."""
+from __future__ import annotations
+
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler, SliceSampler
+
+__all__ = ["make_replay_buffers"]
+
+
+def make_replay_buffers(
+    capacity: int, batch_size: int, num_sequences: int, seq_len: int, *, traj_key=("collector", "traj_ids")
+) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
+    """Two ``TensorDictReplayBuffer`` s over one ``LazyTensorStorage``.
+
+    Extend either one (they share the storage); sample transitions for SAC
+    and DPG from the first and ``num_sequences`` sequences of ``seq_len``
+    consecutive steps of one trajectory (a flat batch of
+    ``num_sequences * seq_len``) for REINFORCE from the second.
+
+    Args:
+        capacity (int): the storage size (transitions).
+        batch_size (int): transitions per sample.
+        num_sequences (int): K, sequences per sample.
+        seq_len (int): T.
+
+    Keyword Args:
+        traj_key: the trajectory id written by torchrl's collectors.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from crail_torchrl.learner import make_replay_buffers
+        >>> transitions, sequences = make_replay_buffers(100, 8, 2, 5)
+        >>> data = TensorDict({"x": torch.arange(20.), ("collector", "traj_ids"): torch.arange(20) // 10}, [20])
+        >>> _ = transitions.extend(data)
+        >>> len(sequences), sequences.sample().shape
+        (20, torch.Size([10]))
+    """
+    for name, value in (("capacity", capacity), ("batch_size", batch_size), ("num_sequences", num_sequences), ("seq_len", seq_len)):
+        if int(value) < 1:
+            raise ValueError(f"{name} must be >= 1, got {value!r}.")
+    storage = LazyTensorStorage(capacity)
+    transitions = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size)
+    sequences = TensorDictReplayBuffer(
+        storage=storage,
+        sampler=SliceSampler(slice_len=seq_len, traj_key=traj_key, strict_length=True),
+        batch_size=num_sequences * seq_len,
+    )
+    return transitions, sequences

@@ -1,0 +1,282 @@
+"""The CRAIL learner: M heterogeneous modules, one mixture behaviour policy, one buffer."""
+from __future__ import annotations
+
+import warnings
+from typing import Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Bounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SoftUpdate
+
+from crail_torchrl.learner.module import ALGORITHMS, LearningModule
+from crail_torchrl.modules import MixtureActor, StochasticActor, make_actor, make_critic
+from crail_torchrl.networks import PRESETS
+from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
+from crail_torchrl.utils import check_coef
+
+__all__ = ["CRAIL", "DEFAULT_LR", "PAPER_MODULES", "parse_module"]
+
+# section 4.1: {SAC, DPG, REINFORCE} x {NN, RBF}
+PAPER_MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "reinforce-rbf")
+_LEARNING = tuple(a for a in ALGORITHMS if a != "fixed")
+# Adam step sizes by algorithm (the paper gives none)
+DEFAULT_LR = {"sac": 3e-4, "dpg": 1e-3, "reinforce": 1e-4, "fixed": 1e-3}
+
+
+def parse_module(description: str) -> tuple[str, str]:
+    """``"sac-nn"`` -> ``("sac", "NN")``; raises a ``ValueError`` listing the valid names."""
+    valid = [f"{a}-{p.lower()}" for a in _LEARNING for p in PRESETS]
+    try:
+        algorithm, preset = description.lower().split("-", 1)
+    except (AttributeError, ValueError):
+        raise ValueError(f"Unknown module {description!r}; valid modules: {valid}.") from None
+    if algorithm not in _LEARNING or preset.upper() not in PRESETS:
+        raise ValueError(f"Unknown module {description!r}; valid modules: {valid}.")
+    return algorithm, preset.upper()
+
+
+class CRAIL:
+    """Trains every module off-policy from shared replay data; acts through their mixture.
+
+    Build it with :meth:`build`. ``crail.mixture`` is the behaviour policy
+    (a :class:`~crail_torchrl.modules.MixtureActor`) to give a ``Collector``;
+    :meth:`update` trains every module once: SAC and DPG modules on a batch
+    of random transitions, REINFORCE modules and the value functions of the
+    fixed controllers on a batch of sequences ``[K, T]``. The BC target of
+    every loss is the current mixture (in stepwise form).
+
+    Modules never advance in lockstep by assumption: :meth:`update_module`
+    trains one module alone, and each keeps its own update count.
+
+    Args:
+        modules (sequence of LearningModule): the modules, in mixture order.
+        mixture (MixtureActor): their behaviour policy.
+        seq_len (int): T, the sequence length of the REINFORCE data.
+    """
+
+    def __init__(self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int):
+        self.modules = {m.name: m for m in modules}
+        self.mixture = mixture
+        self.seq_len = int(seq_len)
+
+    @classmethod
+    def build(
+        cls,
+        modules: Sequence[str] = PAPER_MODULES,
+        obs_dim: int | None = None,
+        action_spec: Bounded | None = None,
+        *,
+        fixed: Mapping[str, torch.nn.Module] | None = None,
+        beta: float = 1.0,
+        bc_coef: float = 1.0,
+        mode: str = "stepwise",
+        gamma: float = 0.99,
+        tau: float = 0.005,
+        seq_len: int = 300,
+        lr: Mapping[str, float] | None = None,
+        exploration_scale: float = 0.3,
+        sac_kwargs: Mapping | None = None,
+        reinforce_kwargs: Mapping | None = None,
+        fixed_value_preset: str = "NN",
+        max_grad_norm: float | None = None,
+    ) -> "CRAIL":
+        """Builds the modules from a short description.
+
+        Args:
+            modules (sequence of str): ``"<algorithm>-<approximator>"`` with
+                algorithm in ``sac``, ``dpg``, ``reinforce`` and approximator
+                in ``nn``, ``rbf``, ``base``, ``wide``, ``deep``. Defaults to
+                the paper's six (section 4.1).
+            obs_dim (int): observation size.
+            action_spec (Bounded): the env's action spec in [-1, 1].
+
+        Keyword Args:
+            fixed (mapping): name -> fixed controller (a ``FixedPolicy``);
+                each gets a V network (``fixed_value_preset``) trained by
+                Monte Carlo with importance weights (Eq. 7).
+            beta (float): inverse temperature of Eq. 2, >= 0.
+            bc_coef (float): eta of Eq. 6 and 17, >= 0 (0 gives CLIS).
+            mode (str): ``"stepwise"`` (Alg. 1) or ``"episodic"`` (Alg. 2).
+            gamma (float): discount. tau (float): target smoothing,
+                ``theta_bar <- (1 - tau) theta_bar + tau theta``.
+            seq_len (int): T of the sequences (300 in the paper).
+            lr (mapping): Adam step size by algorithm, over ``DEFAULT_LR``.
+            exploration_scale (float): pre-tanh std of DPG's exploration density.
+            sac_kwargs (mapping): extra ``SACBCLoss`` arguments
+                (default: one Q network and the paper's V network).
+            reinforce_kwargs (mapping): extra ``ISReinforceLoss`` arguments
+                (``weighting``, ``truncation``, ``baseline``).
+            max_grad_norm (float, optional): gradient clipping for every module.
+
+        Examples:
+            >>> from torchrl.data import Bounded
+            >>> from crail_torchrl.learner import CRAIL
+            >>> crail = CRAIL.build(["sac-rbf", "dpg-rbf", "reinforce-rbf"], 17, Bounded(-1.0, 1.0, (6,)))
+            >>> list(crail.modules)
+            ['sac_rbf', 'dpg_rbf', 'reinforce_rbf']
+            >>> crail.mixture.num_components
+            3
+        """
+        if obs_dim is None or action_spec is None:
+            raise ValueError("build() needs obs_dim and action_spec (e.g. from make_env).")
+        bc_coef = check_coef("bc_coef", bc_coef)
+        check_coef("beta", beta)
+        if seq_len < 1:
+            raise ValueError(f"seq_len must be >= 1, got {seq_len!r}.")
+        lrs = {**DEFAULT_LR, **(lr or {})}
+        unknown = set(lrs) - set(DEFAULT_LR)
+        if unknown:
+            raise ValueError(f"Unknown algorithms in lr: {sorted(unknown)}; valid: {list(DEFAULT_LR)}.")
+        sac_kwargs = {"num_qvalue_nets": 1, **(sac_kwargs or {})}
+        reinforce_kwargs = dict(reinforce_kwargs or {})
+        act_dim = action_spec.shape[-1]
+        learning = []
+        for description in modules:
+            algorithm, preset = parse_module(description)
+            name = f"{algorithm}_{preset.lower()}"
+            if any(m.name == name for m in learning):
+                raise ValueError(f"module {description!r} is listed twice.")
+            if algorithm == "sac":
+                actor = make_actor(preset, "stochastic", obs_dim, action_spec)
+                loss = SACBCLoss(
+                    actor,
+                    make_critic(preset, "Q", obs_dim, act_dim),
+                    make_critic(preset, "V", obs_dim),
+                    bc_coef=bc_coef,
+                    **sac_kwargs,
+                )
+            elif algorithm == "dpg":
+                actor = make_actor(preset, "deterministic", obs_dim, action_spec, exploration_scale=exploration_scale)
+                loss = DDPGBCLoss(actor, make_critic(preset, "Q", obs_dim, act_dim), bc_coef=bc_coef)
+            else:
+                actor = make_actor(preset, "stochastic", obs_dim, action_spec)
+                loss = ISReinforceLoss(
+                    actor, make_critic(preset, "V", obs_dim), gamma=gamma, bc_coef=bc_coef, **reinforce_kwargs
+                )
+            updater = None
+            if algorithm in ("sac", "dpg"):
+                loss.make_value_estimator(gamma=gamma)
+                updater = SoftUpdate(loss, tau=tau)
+            learning.append(
+                LearningModule(
+                    name, algorithm, actor, loss, torch.optim.Adam(loss.parameters(), lr=lrs[algorithm]), updater, max_grad_norm
+                )
+            )
+        for name, policy in (fixed or {}).items():
+            if any(m.name == name for m in learning):
+                raise ValueError(f"fixed controller name {name!r} is already a module name.")
+            loss = ISReinforceLoss(
+                policy, make_critic(fixed_value_preset, "V", obs_dim), gamma=gamma, bc_coef=0.0, **reinforce_kwargs
+            )
+            learning.append(
+                LearningModule(name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=lrs["fixed"]), None, max_grad_norm)
+            )
+        if not learning:
+            raise ValueError("CRAIL needs at least one module.")
+        if not any(isinstance(m.actor, StochasticActor) for m in learning):
+            warnings.warn(
+                "every module of this mixture is deterministic (DPG or fixed controllers): the paper (section 3.2.3) "
+                "needs at least one stochastic module (SAC or REINFORCE) for exploration.",
+                UserWarning,
+                stacklevel=2,
+            )
+        mixture = MixtureActor(
+            [m.actor for m in learning],
+            [m.value_network for m in learning],
+            beta=beta,
+            mode=mode,
+            names=[m.name for m in learning],
+        )
+        bc_target = mixture.as_stepwise()
+        for m in learning:
+            if m.algorithm != "fixed":
+                m.loss.set_behaviour_policy(bc_target)
+        return cls(learning, mixture, seq_len)
+
+    # ------------------------------------------------------------------ training
+    @property
+    def bc_coef(self) -> float:
+        return next((m.loss.bc_coef for m in self.modules.values() if m.algorithm != "fixed"), 0.0)
+
+    @bc_coef.setter
+    def bc_coef(self, value: float) -> None:
+        value = check_coef("bc_coef", value)
+        for m in self.modules.values():
+            if m.algorithm != "fixed":
+                m.loss.bc_coef = value
+
+    def needs(self, data: str) -> bool:
+        """Whether any module trains on ``"transitions"`` or ``"sequences"``."""
+        return any(m.data == data for m in self.modules.values())
+
+    def update_module(self, name: str, batch: TensorDictBase) -> TensorDictBase:
+        """Trains module ``name`` alone, one step on ``batch``."""
+        if name not in self.modules:
+            raise ValueError(f"Unknown module {name!r}; modules: {list(self.modules)}.")
+        module = self.modules[name]
+        if module.data == "sequences":
+            batch = self._as_sequences(batch)
+        return module.update(batch)
+
+    def update(
+        self, transitions: TensorDictBase | None = None, sequences: TensorDictBase | None = None
+    ) -> dict[str, TensorDictBase]:
+        """Trains every module once: transitions for SAC/DPG, sequences for REINFORCE and fixed V.
+
+        A module whose data is not given is left out (for example REINFORCE
+        before the buffer holds a sequence of length T).
+
+        Returns:
+            name -> the module's loss terms and diagnostics.
+        """
+        transitions = self.add_bc_targets(transitions, "transitions")
+        sequences = self.add_bc_targets(sequences, "sequences")
+        out = {}
+        for name, module in self.modules.items():
+            batch = transitions if module.data == "transitions" else sequences
+            if batch is not None:
+                out[name] = self.update_module(name, batch)
+        return out
+
+    @torch.no_grad()
+    def add_bc_targets(self, batch: TensorDictBase | None, data: str) -> TensorDictBase | None:
+        """Samples u ~ pi_bar once at the states of ``batch``, for every loss that trains on it.
+
+        One sample serves all the modules that share the batch (each BC
+        estimate stays unbiased), instead of one mixture pass per module.
+        """
+        users = [m for m in self.modules.values() if m.data == data and m.algorithm != "fixed" and m.loss.bc_coef > 0]
+        if batch is None or not users:
+            return batch
+        keys = users[0].loss.tensor_keys
+        sampler = users[0].loss.behaviour_policy
+        td = batch.select(*sampler.in_keys, strict=False).clone(False)
+        with set_exploration_type(ExplorationType.RANDOM):
+            td = sampler(td)
+        batch = batch.clone(False)
+        batch.set(keys.bc_action, td.get("action"))
+        batch.set(keys.bc_log_prob, td.get("action_log_prob"))
+        return batch
+
+    def _as_sequences(self, batch: TensorDictBase) -> TensorDictBase:
+        if batch.ndim == 2:
+            return batch
+        if batch.ndim != 1 or batch.numel() % self.seq_len:
+            raise ValueError(
+                f"sequences must be [K, T] or a flat batch of K * T={self.seq_len} steps, got {tuple(batch.shape)}."
+            )
+        return batch.reshape(-1, self.seq_len)
+
+    # --------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        return {"modules": {n: m.state_dict() for n, m in self.modules.items()}, "beta": self.mixture.beta}
+
+    def load_state_dict(self, state: dict) -> None:
+        names = sorted(state.get("modules", {}))
+        if names != sorted(self.modules):
+            raise ValueError(f"checkpoint holds modules {names}, this learner has {sorted(self.modules)}.")
+        for n, m in self.modules.items():
+            m.load_state_dict(state["modules"][n])
+        self.mixture.beta = state["beta"]

@@ -1,0 +1,102 @@
+"""One CRAIL learning module: its actor, its loss, its optimiser and its target updater."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.objectives import LossModule, SoftUpdate
+
+__all__ = ["ALGORITHMS", "LearningModule", "NonFiniteLossError"]
+
+# algorithm -> which view of the replay data it trains on
+ALGORITHMS = {"sac": "transitions", "dpg": "transitions", "reinforce": "sequences", "fixed": "sequences"}
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss term of a module is NaN or infinite; raised before any parameter changes."""
+
+    def __init__(self, module: str, term: str, value: torch.Tensor):
+        self.module, self.term = module, term
+        super().__init__(
+            f"module {module!r}: {term} = {value.item() if value.numel() == 1 else value} is not finite; "
+            f"training stopped before its parameters were updated."
+        )
+
+
+@dataclass(eq=False)
+class LearningModule:
+    """A CRAIL module that can be updated on its own (no lockstep with the others).
+
+    Args:
+        name (str): unique name, e.g. ``"sac_nn"``.
+        algorithm (str): ``"sac"``, ``"dpg"``, ``"reinforce"`` or ``"fixed"``.
+        actor: the module's policy (``dist_params``/``log_density``).
+        loss (LossModule): ``SACBCLoss``, ``DDPGBCLoss`` or ``ISReinforceLoss``
+            (a fixed controller uses ``ISReinforceLoss`` for its V only).
+        optimizer (torch.optim.Optimizer): over ``loss.parameters()``.
+        target_updater (SoftUpdate, optional): stepped after every update.
+        max_grad_norm (float, optional): gradient clipping. Defaults to ``None``.
+    """
+
+    name: str
+    algorithm: str
+    actor: torch.nn.Module
+    loss: LossModule
+    optimizer: torch.optim.Optimizer
+    target_updater: SoftUpdate | None = None
+    max_grad_norm: float | None = None
+    num_updates: int = field(default=0)
+
+    def __post_init__(self):
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"Unknown algorithm {self.algorithm!r}; valid algorithms: {list(ALGORITHMS)}.")
+
+    @property
+    def data(self) -> str:
+        """``"transitions"`` (SAC, DPG) or ``"sequences"`` (REINFORCE, fixed controllers)."""
+        return ALGORITHMS[self.algorithm]
+
+    @property
+    def value_network(self):
+        """The TensorDict module writing this module's V_i(x), read by the mixture (Eq. 2)."""
+        return self.loss.state_value_network()
+
+    def terms(self, out: TensorDictBase) -> list[str]:
+        keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
+        if self.algorithm == "fixed":
+            keys = [k for k in keys if k == "loss_value"]  # the policy is fixed: only V is trained
+        return keys
+
+    def update(self, batch: TensorDictBase) -> TensorDictBase:
+        """One gradient step on ``batch``; returns the loss terms and diagnostics (detached).
+
+        Raises:
+            NonFiniteLossError: if a term is NaN or infinite; nothing is updated then.
+        """
+        out = self.loss(batch)
+        terms = self.terms(out)
+        for term in terms:
+            if not torch.isfinite(out[term]).all():
+                raise NonFiniteLossError(self.name, term, out[term].detach())
+        total = sum(out[t] for t in terms)
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        if self.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.max_grad_norm)
+        self.optimizer.step()
+        if self.target_updater is not None:
+            self.target_updater.step()
+        self.num_updates += 1
+        out = out.detach()
+        if self.algorithm == "fixed":
+            out = out.exclude("loss_actor", "loss_bc")
+        return out
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "num_updates": self.num_updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.num_updates = int(state["num_updates"])

@@ -1,0 +1,148 @@
+"""The CRAIL learner on real envs with tiny networks."""
+import copy
+
+import pytest
+import torch
+from torchrl.collectors import Collector
+
+from crail_torchrl.envs import make_env
+from crail_torchrl.learner import CRAIL, NonFiniteLossError, make_replay_buffers, parse_module
+from crail_torchrl.modules import FixedPolicy
+
+T = 10  # sequence length, tiny
+
+
+def _snapshot(module):
+    return {k: v.detach().clone() for k, v in module.loss.named_parameters()}
+
+
+def _changed(before, module):
+    now = dict(module.loss.named_parameters())
+    return {k for k in before if not torch.equal(before[k], now[k].detach())}
+
+
+def _setup(modules, backend="gymnasium", fixed=False, **kw):
+    env = make_env("halfcheetah", backend, seed=0)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    spec = env.full_action_spec["action"]
+    controllers = {"sine": FixedPolicy(lambda obs: torch.sin(obs[..., :6]), spec)} if fixed else None
+    crail = CRAIL.build(modules, obs_dim, spec, fixed=controllers, seq_len=T, beta=0.5, **kw)
+    transitions, sequences = make_replay_buffers(1000, 32, 2, T)
+    collector = Collector(env, crail.mixture, frames_per_batch=3 * T, total_frames=3 * T)
+    for data in collector:
+        transitions.extend(data.reshape(-1))
+    collector.shutdown()
+    return crail, transitions, sequences
+
+
+def test_one_update_trains_every_learning_module_and_no_fixed_policy():
+    crail, transitions, sequences = _setup(["sac-rbf", "dpg-nn", "reinforce-base"], fixed=True, bc_coef=0.5)
+    before = {n: _snapshot(m) for n, m in crail.modules.items()}
+    fixed = crail.modules["sine"]
+    td = transitions.sample()
+    action_before = fixed.actor.dist_params(td)[0].clone()
+    out = crail.update(transitions.sample(), sequences.sample())
+    assert set(out) == {"sac_rbf", "dpg_nn", "reinforce_base", "sine"}
+    for name in ("sac_rbf", "dpg_nn", "reinforce_base"):
+        changed = _changed(before[name], crail.modules[name])
+        assert any(k.startswith("actor_network_params") for k in changed), (name, changed)
+        assert any(not k.startswith("actor_network_params") for k in changed), (name, changed)
+        assert out[name]["loss_bc"] > 0
+    # the fixed controller: its V is trained, its policy is what it was
+    changed = _changed(before["sine"], fixed)
+    assert changed and all(k.startswith("value_network_params") for k in changed)
+    assert not any(p.requires_grad for p in fixed.actor.parameters())
+    torch.testing.assert_close(fixed.actor.dist_params(td)[0], action_before)
+    assert "loss_actor" not in out["sine"].keys()
+    for m in crail.modules.values():
+        assert m.num_updates == 1
+
+
+def test_modules_update_independently():
+    crail, transitions, sequences = _setup(["sac-rbf", "dpg-rbf"])
+    before = {n: _snapshot(m) for n, m in crail.modules.items()}
+    crail.update_module("dpg_rbf", transitions.sample())
+    crail.update_module("dpg_rbf", transitions.sample())
+    assert _changed(before["dpg_rbf"], crail.modules["dpg_rbf"])
+    assert not _changed(before["sac_rbf"], crail.modules["sac_rbf"])
+    assert crail.modules["dpg_rbf"].num_updates == 2 and crail.modules["sac_rbf"].num_updates == 0
+    with pytest.raises(ValueError, match="Unknown module 'sac_nn'.*'dpg_rbf'"):
+        crail.update_module("sac_nn", transitions.sample())
+
+
+def test_bc_target_is_the_current_mixture():
+    crail, transitions, _ = _setup(["sac-rbf", "reinforce-rbf"], bc_coef=1.0)
+    for m in crail.modules.values():
+        assert m.loss.behaviour_policy.actors is crail.mixture.actors
+        assert m.loss.behaviour_policy.mode == "stepwise"
+
+
+def test_mixture_reads_the_trained_value_functions():
+    crail, transitions, _ = _setup(["sac-rbf", "dpg-rbf"])
+    td = transitions.sample()
+    sac = crail.modules["sac_rbf"]
+    with torch.no_grad():
+        for p in sac.loss.value_network_params.values(True, True):
+            p.add_(1.0)
+    values = crail.mixture.state_values(td)
+    torch.testing.assert_close(values[:, 0:1], sac.loss.state_value(td))
+    torch.testing.assert_close(values[:, 1:2], crail.modules["dpg_rbf"].loss.state_value(td))
+
+
+def test_dpg_only_mixture_warns():
+    env = make_env("hopper")
+    obs_dim, spec = env.observation_spec["observation"].shape[-1], env.full_action_spec["action"]
+    with pytest.warns(UserWarning, match="at least one stochastic module"):
+        CRAIL.build(["dpg-nn", "dpg-rbf"], obs_dim, spec)
+
+
+def test_non_finite_loss_stops_training_and_names_module_and_term():
+    crail, transitions, _ = _setup(["sac-rbf", "dpg-rbf"])
+    batch = transitions.sample()
+    batch["next", "reward"][0] = float("nan")
+    module = crail.modules["dpg_rbf"]
+    before = _snapshot(module)
+    with pytest.raises(NonFiniteLossError, match="module 'dpg_rbf': loss_value"):
+        crail.update_module("dpg_rbf", batch)
+    assert not _changed(before, module)
+    assert module.num_updates == 0
+
+
+def test_bad_descriptions():
+    env = make_env("hopper")
+    obs_dim, spec = env.observation_spec["observation"].shape[-1], env.full_action_spec["action"]
+    with pytest.raises(ValueError, match="Unknown module 'ppo-nn'; valid modules: .*'sac-nn'"):
+        CRAIL.build(["ppo-nn"], obs_dim, spec)
+    with pytest.raises(ValueError, match="bc_coef"):
+        CRAIL.build(["sac-rbf"], obs_dim, spec, bc_coef=-1)
+    with pytest.raises(ValueError, match="beta"):
+        CRAIL.build(["sac-rbf"], obs_dim, spec, beta=-1)
+    with pytest.raises(ValueError, match="listed twice"):
+        CRAIL.build(["sac-rbf", "SAC-RBF"], obs_dim, spec)
+    assert parse_module("Reinforce-Deep") == ("reinforce", "DEEP")
+
+
+@pytest.mark.parametrize("backend", ["gymnasium", "dm_control"])
+def test_paper_six_modules_train_on_both_backends(backend):
+    crail, transitions, sequences = _setup(
+        ["sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "reinforce-rbf"], backend, bc_coef=1.0
+    )
+    out = crail.update(transitions.sample(), sequences.sample())
+    assert len(out) == 6
+    for name, terms in out.items():
+        for k, v in terms.items():
+            assert torch.isfinite(v).all(), (name, k)
+
+
+def test_state_dict_round_trip():
+    crail, transitions, sequences = _setup(["sac-rbf", "reinforce-rbf"])
+    crail.update(transitions.sample(), sequences.sample())
+    state = copy.deepcopy(crail.state_dict())
+    other, _, _ = _setup(["sac-rbf", "reinforce-rbf"])
+    other.load_state_dict(state)
+    td = transitions.sample()
+    torch.testing.assert_close(other.mixture.state_values(td), crail.mixture.state_values(td))
+    assert other.modules["sac_rbf"].num_updates == 1
+    wrong, _, _ = _setup(["sac-rbf"])
+    with pytest.raises(ValueError, match="checkpoint holds modules"):
+        wrong.load_state_dict(state)
