@@ -1,0 +1,67 @@
+# CRAIL recipe configuration. The defaults are the README's main job
+# (`make train`): a short CRAIL run on HalfCheetah-v5 with the paper's six
+# modules. Switch experiment, task and backend from the command line:
+#   python recipes/train.py experiment=clis env.task=walker2d env.backend=dm_control
+defaults:
+  - experiment: crail
+  - _self_
+
+seed: 0
+run_dir: runs/${experiment.name}_${env.task}_${env.backend}_s${seed}
+
+env:
+  task: halfcheetah          # hopper | halfcheetah | walker2d | ant, or a raw id (HalfCheetah-v5, cheetah-run)
+  backend: gymnasium         # gymnasium | dm_control
+  max_episode_steps: null    # null: the task's own limit (1000 steps)
+
+agent:
+  beta: 0.05                 # inverse temperature of the mixing weights (Eq. 2)
+  bc_coef: 0.1               # eta, weight of the behaviour-cloning KL (Eq. 6, 17); 0 = CLIS
+  gamma: 0.99                # discount
+  tau: 0.005                 # target-network smoothing (Alg. 4-5, line 7/5)
+  seq_len: 300               # T, the REINFORCE sequence length (section 4.1)
+  num_sequences: 4           # K, sequences per REINFORCE update
+  exploration_scale: 0.3     # pre-tanh std of the DPG exploration density
+  lr_sac: 3.0e-4             # Adam step sizes by algorithm
+  lr_dpg: 1.0e-3
+  lr_reinforce: 1.0e-4
+  lr_fixed: 1.0e-3           # the V of fixed controllers
+  num_qvalue_nets: 1         # the paper's SAC has one Q network
+  weighting: multiple        # REINFORCE importance weights: multiple | truncated | self_normalized
+  truncation: 10.0           # C of the truncated ratio min(rho, C)
+  max_grad_norm: 10.0        # gradient clipping for every module (null: none)
+
+collector:
+  total_frames: 6000         # environment steps in all
+  frames_per_batch: 100      # steps collected between update phases
+  updates_per_frame: 0.5     # gradient updates of every module per collected step
+
+buffer:
+  capacity: 1000000          # replay size D
+  batch_size: 256            # transitions per SAC / DPG update
+
+eval:
+  every_frames: 2000         # evaluate every module alone, and the mixture
+  episodes: 1                # episodes per evaluation (10 in the paper)
+  max_episode_steps: 1000
+
+checkpoint:
+  every_frames: 2000         # periodic checkpoint (modules, optimisers, buffer, counters)
+
+logger:
+  backend: csv               # csv | tensorboard | wandb
+  progress: true             # tqdm progress bar
+
+mass_change:                 # section 4.2: scale one body's mass at a frame
+  frame: null                # null: never
+  body: torso
+  scale: 3.0
+
+threads: 1                   # torch intra-op threads
+
+hydra:
+  run:
+    dir: ${run_dir}
+  output_subdir: hydra
+  job:
+    chdir: false

@@ -1,0 +1,135 @@
+"""The recipe end to end, with tiny budgets, on both backends."""
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+spec = importlib.util.spec_from_file_location("crail_train", RECIPES / "train.py")
+train = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(train)
+
+TINY = [
+    "collector.total_frames=40",
+    "collector.frames_per_batch=20",
+    "collector.updates_per_frame=0.1",
+    "buffer.batch_size=16",
+    "agent.seq_len=10",
+    "agent.num_sequences=2",
+    "eval.every_frames=20",
+    "eval.episodes=1",
+    "eval.max_episode_steps=10",
+    "checkpoint.every_frames=20",
+    "buffer.capacity=1000",
+    "logger.progress=false",
+]
+
+
+def config(run_dir, *overrides):
+    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
+        return compose("config", overrides=[f"run_dir={run_dir}", *TINY, *overrides])
+
+
+def scalar_rows(run_dir, name):
+    path = Path(run_dir) / "logs" / "scalars" / f"{name}.csv"
+    return [tuple(float(x) for x in line.split(",")) for line in path.read_text().splitlines()]
+
+
+EXPERIMENTS = ["crail", "clis", "clis_original", "single", "mass_change", "cpg"]
+
+
+@pytest.mark.parametrize("backend", ["gymnasium", "dm_control"])
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_configuration_runs_end_to_end(tmp_path, experiment, backend):
+    extra = ["experiment.module=dpg-rbf"] if experiment == "single" else []
+    cfg = config(tmp_path, f"experiment={experiment}", f"env.backend={backend}", *extra)
+    if experiment == "single":  # DPG alone: no stochastic module to explore
+        with pytest.warns(UserWarning, match="at least one stochastic module"):
+            result = train.run(cfg)
+    else:
+        result = train.run(cfg)
+    meta = json.loads((tmp_path / "run.json").read_text())
+    assert meta["backend"] == backend and meta["experiment"] == cfg.experiment.name
+    assert result["frames"] == 40
+    names = meta["modules"]
+    assert set(result["eval"]) == set(names) | {"mixture"}
+    assert all(torch.isfinite(torch.tensor(v)) for v in result["eval"].values())
+    for name in names:
+        steps = [s for s, _ in scalar_rows(tmp_path, f"weights/{name}")]
+        assert steps == [20, 40]
+    assert (tmp_path / "checkpoint" / "state.pt").exists()
+    pngs = [Path(f) for f in result["figures"] if f.endswith(".png")]
+    assert pngs and all(f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in pngs)
+    if experiment == "mass_change":
+        assert scalar_rows(tmp_path, "train/mass_scale") == [(20.0, 3.0)]  # at half of 40 frames
+    if experiment == "cpg":
+        assert "cpg" in names
+
+
+def test_every_family_runs(tmp_path):
+    for task in ["hopper", "walker2d", "ant"]:
+        result = train.run(config(tmp_path / task, f"env.task={task}", "experiment=cpg", "collector.total_frames=20"))
+        assert result["frames"] == 20
+
+
+def test_resume_after_interruption_continues_where_it_stopped(tmp_path, monkeypatch):
+    cfg = config(tmp_path, "experiment=crail", "collector.total_frames=60", "checkpoint.every_frames=40")
+    real = train.evaluate_all
+    calls = []
+
+    def interrupted(*args, **kwargs):  # the third evaluation (frame 60) is interrupted
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train, "evaluate_all", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train.run(cfg)
+    # the checkpoint was taken at frame 40; frame 60 was logged before the interruption
+    state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
+    assert state["counters"]["frames"] == 40
+    assert [s for s, _ in scalar_rows(tmp_path, "weights/sac_nn")] == [20, 40, 60]
+    monkeypatch.setattr(train, "evaluate_all", real)
+    result = train.run(cfg)  # the same command resumes
+    assert result["frames"] == 60
+    # every frame is logged once, in order: the resumed run did not restart at 0
+    assert [s for s, _ in scalar_rows(tmp_path, "weights/sac_nn")] == [20, 40, 60]
+    assert [s for s, _ in scalar_rows(tmp_path, "eval/mixture/return")] == [20, 40, 60]
+    state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
+    assert state["counters"]["frames"] == 60
+    assert state["learner"]["modules"]["sac_nn"]["num_updates"] == 6
+
+
+def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_path):
+    cfg = config(tmp_path, "experiment=single", "experiment.module=sac-rbf", "collector.total_frames=60")
+    train.run(config(tmp_path, "experiment=single", "experiment.module=sac-rbf", "collector.total_frames=20"))
+    state = tmp_path / "checkpoint" / "state.pt"
+    state.write_bytes(b"not a checkpoint")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    with pytest.raises(RuntimeError, match="cannot resume from .*checkpoint.*left as they are"):
+        train.run(cfg)
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    assert state.read_bytes() == b"not a checkpoint"
+    with pytest.raises(RuntimeError, match="holds another run"):
+        train.run(config(tmp_path, "experiment=crail"))
+
+
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("env.task=halfcheeta", "Unknown task 'halfcheeta'; valid tasks"),
+        ("env.backend=mjx", "Unknown backend 'mjx'; valid backends"),
+        ("experiment.module=sac-mlp", "Unknown module 'sac-mlp'; valid modules"),
+        ("collector.total_frames=-5", "collector.total_frames must be a positive integer, got -5"),
+        ("logger.backend=mlflow", "Unknown logger 'mlflow'"),
+    ],
+)
+def test_bad_overrides_fail_at_start_up(tmp_path, override, message):
+    run_dir = tmp_path / "run"
+    with pytest.raises(ValueError, match=message):
+        train.run(config(run_dir, "experiment=single", override))
+    assert not run_dir.exists()
