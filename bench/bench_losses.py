@@ -7,6 +7,9 @@ in one process, so machine noise hits both; we print medians and the ratio.
     python bench/bench_losses.py --batch 256 --reps 50
 
 Target (issue 3): SACBCLoss at bc_coef=0 costs <= 1.05x torchrl's SACLoss.
+It also prints the achieved GFLOP/s of the NN x SAC update (FLOPs counted by
+``torch.utils.flop_counter``) against the float32 matmul peak measured in the
+same run at the paper's layer sizes.
 """
 from __future__ import annotations
 
@@ -72,6 +75,47 @@ def time_pair(fns: dict, data, reps: int, warmup: int = 5) -> dict:
     return {k: statistics.median(v) * 1e3 for k, v in times.items()}
 
 
+def matmul_peak_gflops(reps: int = 200) -> dict[str, float]:
+    """Median float32 matmul throughput at the shapes of a (400, 300) layer, batch 256, and at 1024^3."""
+    out = {}
+    for name, (m, k, n) in {"256x400x300": (256, 400, 300), "1024x1024x1024": (1024, 1024, 1024)}.items():
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        for _ in range(10):
+            a @ b
+        ts = []
+        for _ in range(reps if m < 1024 else 20):
+            t0 = time.perf_counter()
+            a @ b
+            ts.append(time.perf_counter() - t0)
+        out[name] = 2 * m * k * n / statistics.median(ts) / 1e9
+    return out
+
+
+def update_flops(update, data) -> int:
+    """FLOPs of one update, by torch's FLOP formulas (matmuls, convolutions), counted at dispatch.
+
+    ``FlopCounterMode`` itself cannot be used: its module tracker tests
+    tensordicts for truth, which tensordict forbids.
+    """
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils.flop_counter import flop_registry
+
+    class Count(TorchDispatchMode):
+        total = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            out = func(*args, **kwargs)
+            formula = flop_registry.get(func._overloadpacket)
+            if formula is not None:
+                Count.total += formula(*args, **kwargs, out_val=out)
+            return out
+
+    with Count():
+        update(data.clone())
+    return Count.total
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=256, help="transitions per update")
@@ -81,7 +125,7 @@ def main():
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     data = batch(args.batch)
-    rows = []
+    rows, flops = [], {}
     for preset in ("NN", "RBF"):
         actor = make_actor(preset, "stochastic", OBS, SPEC)
         q, v = make_critic(preset, "Q", OBS, ACT), make_critic(preset, "V", OBS)
@@ -95,6 +139,8 @@ def main():
             }
             t = time_pair(fns, data, args.reps)
             rows.append((f"SAC {version} {preset}", t["torchrl"], t["ours_bc0"], t["ours_bc1"]))
+            if preset == "NN":
+                flops[version] = (update_flops(fns["ours_bc0"], data), t["ours_bc0"])
         dactor = make_actor(preset, "deterministic", OBS, SPEC)
         nets = lambda: (copy.deepcopy(dactor), copy.deepcopy(q))  # noqa: E731
         fns = {
@@ -117,6 +163,12 @@ def main():
     print(f"{'loss':<18}{'torchrl ms':>11}{'ours bc=0':>11}{'ratio':>8}{'ours bc=1':>11}{'ratio':>8}")
     for name, ref, bc0, bc1 in rows:
         print(f"{name:<18}{ref:>11.2f}{bc0:>11.2f}{bc0 / ref:>8.3f}{bc1:>11.2f}{bc1 / ref:>8.3f}")
+    peak = matmul_peak_gflops()
+    print("\nfloat32 matmul peak: " + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in peak.items()))
+    for version, (n, ms) in flops.items():
+        achieved = n / (ms / 1e3) / 1e9
+        print(f"NN x SAC {version} update (bc=0): {n / 1e9:.2f} GFLOP, {ms:.2f} ms -> {achieved:.0f} GFLOP/s "
+              f"= {achieved / peak['256x400x300']:.0%} of the matmul peak at 256x400x300")
 
 
 if __name__ == "__main__":

@@ -69,10 +69,20 @@ def test_every_configuration_runs_end_to_end(tmp_path, experiment, backend):
         assert "cpg" in names
 
 
-def test_every_family_runs(tmp_path):
+@pytest.mark.parametrize("backend", ["gymnasium", "dm_control"])
+def test_every_family_runs(tmp_path, backend):
     for task in ["hopper", "walker2d", "ant"]:
-        result = train.run(config(tmp_path / task, f"env.task={task}", "experiment=cpg", "collector.total_frames=20"))
-        assert result["frames"] == 20
+        for experiment in ["crail", "cpg"]:
+            run_dir = tmp_path / f"{task}_{experiment}"
+            overrides = [f"env.task={task}", f"env.backend={backend}", f"experiment={experiment}", "collector.total_frames=20"]
+            result = train.run(config(run_dir, *overrides))
+            assert result["frames"] == 20
+            assert json.loads((run_dir / "run.json").read_text())["task"] == task
+
+
+def test_tensorboard_logger(tmp_path):
+    train.run(config(tmp_path, "experiment=single", "experiment.module=sac-rbf", "logger.backend=tensorboard"))
+    assert list((tmp_path / "logs").rglob("events.out.tfevents*"))
 
 
 def test_resume_after_interruption_continues_where_it_stopped(tmp_path, monkeypatch):
