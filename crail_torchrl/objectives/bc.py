@@ -53,8 +53,8 @@ class BehaviourCloningMixin:
     """Adds the BC term to a ``LossModule``; the one place it is implemented.
 
     A loss that mixes this in calls :meth:`_init_bc` in its constructor and
-    :meth:`bc_term` in its forward, and declares ``bc_action`` and
-    ``bc_log_prob`` in its ``_AcceptedKeys``.
+    :meth:`add_bc_term` at the end of its forward, and declares ``bc_action``
+    and ``bc_log_prob`` in its ``_AcceptedKeys``.
     """
 
     def _init_bc(self, bc_coef: float, behaviour_policy: TensorDictModuleBase | None, bc_num_samples: int) -> None:
@@ -130,4 +130,16 @@ class BehaviourCloningMixin:
         else:
             kl = cross_entropy
         out["loss_bc"] = self.bc_coef * kl
+        return out
+
+    def add_bc_term(self, out: TensorDictBase, states: TensorDictBase) -> TensorDictBase:
+        """Adds :meth:`bc_term` of the loss's own actor to the loss output ``out``.
+
+        With ``bc_coef == 0`` nothing is computed and ``loss_bc`` is a constant 0,
+        so the loss is exactly its base algorithm.
+        """
+        if self.bc_coef > 0:
+            out.update(self.bc_term(states, self.actor_network, self.actor_network_params))
+        else:
+            out.set("loss_bc", torch.zeros((), device=out["loss_actor"].device))
         return out

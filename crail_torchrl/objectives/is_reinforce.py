@@ -235,11 +235,7 @@ class ISReinforceLoss(BehaviourCloningMixin, LossModule):
             "return_mean": returns.mean(),
             "baseline": b.mean() if b.ndim else b,
         }
-        if self.bc_coef > 0:
-            out.update(self.bc_term(tensordict.reshape(-1), self.actor_network, self.actor_network_params))
-        else:
-            out["loss_bc"] = torch.zeros((), dtype=reward.dtype)
-        return TensorDict(out, batch_size=[])
+        return self.add_bc_term(TensorDict(out, batch_size=[]), tensordict.reshape(-1))
 
     @torch.no_grad()
     def state_value(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -112,12 +112,7 @@ class SACBCLoss(BehaviourCloningMixin, SACLoss):
         SACLoss.out_keys.fset(self, values)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        out = super().forward(tensordict)
-        if self.bc_coef > 0:
-            out.update(self.bc_term(tensordict, self.actor_network, self.actor_network_params))
-        else:
-            out.set("loss_bc", torch.zeros((), device=out["loss_actor"].device))
-        return out
+        return self.add_bc_term(super().forward(tensordict), tensordict)
 
     @torch.no_grad()
     def state_value(self, tensordict: TensorDictBase, num_samples: int = 4) -> torch.Tensor:
