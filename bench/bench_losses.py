@@ -121,8 +121,10 @@ def main():
     parser.add_argument("--batch", type=int, default=256, help="transitions per update")
     parser.add_argument("--reps", type=int, default=50, help="timed updates per loss")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--keep-denormals", action="store_true", help="do not flush denormal floats to zero")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(not args.keep_denormals)  # as the recipe does
     torch.manual_seed(0)
     data = batch(args.batch)
     rows, flops = [], {}

@@ -103,14 +103,17 @@ def main():
     parser.add_argument("--num-sequences", type=int, default=4, help="K sequences per REINFORCE update")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--modules", type=int, nargs="+", default=[1, 2, 4, 6], help="values of M")
+    parser.add_argument("--keep-denormals", action="store_true", help="do not flush denormal floats to zero")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(not args.keep_denormals)  # as the recipe does
     torch.manual_seed(0)
     ref = torchrl_sac_loop(args)
     rows = [(m, crail_loop(m, args)) for m in args.modules]
     ref_after = torchrl_sac_loop(args)  # again, to see the drift of a shared machine
     print(f"HalfCheetah-v5, {args.updates_per_frame} updates/frame, batch {args.batch}, T={args.seq_len}, "
-          f"K={args.num_sequences}, {args.threads} thread(s), {args.frames} timed frames")
+          f"K={args.num_sequences}, {args.threads} thread(s), {args.frames} timed frames, "
+          f"flush denormals={not args.keep_denormals}")
     print(f"torchrl SACLoss single-module loop: {ref:.1f} steps/s (before), {ref_after:.1f} (after)")
     base = (ref + ref_after) / 2
     print(f"{'M':>3}{'modules':>60}{'steps/s':>10}{'cost vs torchrl SAC':>22}")

@@ -196,6 +196,9 @@ def run(cfg: DictConfig) -> dict:
     """Trains, evaluates, logs and checkpoints one run; returns the final evaluation."""
     validate(cfg)
     torch.set_num_threads(cfg.threads)
+    # Tiny importance weights make tiny gradients; denormal floats slow CPU
+    # matmuls several-fold (REINFORCE x NN: 53 -> 17 ms an update, docs/results.md).
+    torch.set_flush_denormal(True)
     torch.manual_seed(cfg.seed)
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     run_dir = Path(cfg.run_dir)
