@@ -18,9 +18,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
-import os
 import shutil
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -200,7 +198,7 @@ def run(cfg: DictConfig) -> dict:
     # matmuls several-fold (REINFORCE x NN: 53 -> 17 ms an update, docs/results.md).
     torch.set_flush_denormal(True)
     torch.manual_seed(cfg.seed)
-    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    warnings.filterwarnings("ignore", category=DeprecationWarning, module="torchrl|tensordict")  # theirs, not ours
     run_dir = Path(cfg.run_dir)
     env, eval_env, crail, transitions, sequences = build(cfg)
     modules = list(crail.modules)

@@ -8,8 +8,6 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from crail_torchrl.envs import make_env
 from crail_torchrl.modules import (
-    DeterministicActor,
-    StochasticActor,
     make_actor,
     make_critic,
     squashed_normal_log_prob,

@@ -1,5 +1,4 @@
 """MixtureActor (Eq. 1 and Eq. 2, Alg. 1 and Alg. 2)."""
-import math
 
 import pytest
 import torch
