@@ -161,7 +161,7 @@ class CRAIL:
                 updater = SoftUpdate(loss, tau=tau)
             learning.append(
                 LearningModule(
-                    name, algorithm, actor, loss, torch.optim.Adam(loss.parameters(), lr=lrs[algorithm]), updater, max_grad_norm
+                    name, algorithm, actor, loss, torch.optim.Adam(loss.parameters(), lr=lrs[algorithm], fused=True), updater, max_grad_norm
                 )
             )
         for name, policy in (fixed or {}).items():
@@ -171,7 +171,7 @@ class CRAIL:
                 policy, make_critic(fixed_value_preset, "V", obs_dim), gamma=gamma, bc_coef=0.0, **reinforce_kwargs
             )
             learning.append(
-                LearningModule(name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=lrs["fixed"]), None, max_grad_norm)
+                LearningModule(name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=lrs["fixed"], fused=True), None, max_grad_norm)
             )
         if not learning:
             raise ValueError("CRAIL needs at least one module.")
