@@ -26,7 +26,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from tensordict.nn import TensorDictModule
 
 from crail_torchrl.envs import make_env
-from crail_torchrl.learner import CRAIL, PAPER_MODULES, make_replay_buffers
+from crail_torchrl.learner import CRAIL, PAPER_MODULES, make_replay_buffers, sample_sequences
 
 warnings.filterwarnings("ignore")
 SUBSETS = {1: PAPER_MODULES[:1], 2: PAPER_MODULES[:2], 4: PAPER_MODULES[:4], 6: PAPER_MODULES}
@@ -38,13 +38,7 @@ def crail_loop(m: int, args) -> float:
     transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len)
 
     def update():
-        seq = None
-        if crail.needs("sequences") and len(transitions) >= args.seq_len * args.num_sequences:
-            try:
-                seq = sequences.sample()
-            except RuntimeError:
-                seq = None
-        crail.update(transitions.sample(), seq)
+        crail.update(transitions.sample(), sample_sequences(sequences) if crail.needs("sequences") else None)
 
     return _loop(env, crail.mixture, transitions, update, args)
 

@@ -32,7 +32,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import get_logger
 
 from crail_torchrl.envs import make_env, resolve_task, scale_body_mass
-from crail_torchrl.learner import CRAIL, make_replay_buffers, parse_module
+from crail_torchrl.learner import CRAIL, make_replay_buffers, parse_module, sample_sequences
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg
 
 EXPERIMENTS = ("crail", "clis", "clis_original", "single", "mass_change", "cpg")
@@ -247,11 +247,10 @@ def run(cfg: DictConfig) -> dict:
                 logger.log_scalar("train/mass_scale", cfg.mass_change.scale, step=counters["frames"])
             # gradient updates: updates_per_frame per collected step, every module each time (Alg. 1 l.8-10)
             update_budget += frames * cfg.collector.updates_per_frame
-            enough_sequences = len(transitions) >= cfg.agent.seq_len * cfg.agent.num_sequences
             logs: dict[str, list[float]] = {}
             while update_budget >= 1:
                 update_budget -= 1
-                seq = _sample_sequences(sequences) if enough_sequences and crail.needs("sequences") else None
+                seq = sample_sequences(sequences) if crail.needs("sequences") else None
                 out = crail.update(transitions.sample() if crail.needs("transitions") else None, seq)
                 counters["updates"] += 1
                 for name, terms in out.items():
@@ -295,13 +294,6 @@ def run(cfg: DictConfig) -> dict:
     print_table(latest_eval, weights, modules)
     figures = make_figures(run_dir)
     return {"eval": latest_eval, "weights": weights, "frames": counters["frames"], "figures": figures}
-
-
-def _sample_sequences(sequences):
-    try:
-        return sequences.sample()
-    except RuntimeError:  # no trajectory holds T steps yet
-        return None
 
 
 def _postfix(fps, latest_eval, modules, weights) -> str:

@@ -1,5 +1,5 @@
 """The CRAIL learner: modules, their mixture, and the update of all of them from one buffer."""
-from crail_torchrl.learner.buffers import make_replay_buffers
+from crail_torchrl.learner.buffers import make_replay_buffers, sample_sequences
 from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, parse_module
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
 
@@ -12,4 +12,5 @@ __all__ = [
     "PAPER_MODULES",
     "make_replay_buffers",
     "parse_module",
+    "sample_sequences",
 ]

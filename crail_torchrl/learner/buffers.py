@@ -4,7 +4,7 @@ from __future__ import annotations
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 
-__all__ = ["make_replay_buffers"]
+__all__ = ["make_replay_buffers", "sample_sequences"]
 
 
 def make_replay_buffers(
@@ -47,3 +47,21 @@ def make_replay_buffers(
         batch_size=num_sequences * seq_len,
     )
     return transitions, sequences
+
+
+def sample_sequences(sequences: TensorDictReplayBuffer):
+    """A batch of sequences, or ``None`` while the storage holds fewer than ``batch_size`` steps
+    or no trajectory of ``slice_len`` steps yet (REINFORCE then waits; SAC and DPG go on).
+
+    Examples:
+        >>> from crail_torchrl.learner import make_replay_buffers, sample_sequences
+        >>> _, sequences = make_replay_buffers(100, 8, 2, 5)
+        >>> sample_sequences(sequences) is None
+        True
+    """
+    if len(sequences) < sequences.batch_size:
+        return None
+    try:
+        return sequences.sample()
+    except RuntimeError:  # no trajectory holds T steps yet
+        return None

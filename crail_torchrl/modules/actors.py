@@ -172,11 +172,8 @@ class DeterministicActor(TensorDictModule):
         in_keys: Sequence[str] = ("observation",),
     ):
         check_action_spec(action_spec)
-        if not exploration_scale > 0:
-            raise ValueError(f"exploration_scale must be > 0, got {exploration_scale!r}.")
-        super().__init__(
-            _SquashedMean(net, float(exploration_scale)), in_keys=list(in_keys), out_keys=["loc", "action", "action_log_prob"]
-        )
+        super().__init__(_SquashedMean(net, 1.0), in_keys=list(in_keys), out_keys=["loc", "action", "action_log_prob"])
+        self.exploration_scale = exploration_scale  # checked by the setter
         # a Composite, as a ProbabilisticActor's: what a Collector reads
         self.spec = Composite(action=action_spec, action_log_prob=Unbounded(shape=action_spec.shape[:-1]))
 

@@ -224,8 +224,7 @@ class ISReinforceLoss(BehaviourCloningMixin, LossModule):
         loss_value = 0.5 * ((pred - target).pow(2) * maskf).sum() / maskf.sum()
 
         with torch.no_grad():
-            w_seq = self._weights(log_rho) if self.weighting != "self_normalized" else w
-            ess = w_seq.sum().pow(2) / w_seq.pow(2).sum().clamp_min(1e-30) / B
+            ess = w.sum().pow(2) / w.pow(2).sum().clamp_min(1e-30) / B
         out = {
             "loss_actor": loss_actor,
             "loss_value": loss_value,
