@@ -97,9 +97,17 @@ class NormalizedRBF(nn.Module):
         nn.init.zeros_(self.linear.weight)
 
     def log_activations(self, x: torch.Tensor) -> torch.Tensor:
-        """``log a_j(x) = -||s_j * (x - c_j)||^2``, shape ``[..., N]``."""
-        diff = (x.unsqueeze(-2) - self.centers) * self.scales
-        return -diff.pow(2).sum(-1)
+        """``log a_j(x) = -||s_j * (x - c_j)||^2``, shape ``[..., N]``.
+
+        Expanded as ``sum_k s_jk^2 x_k^2 - 2 sum_k s_jk^2 c_jk x_k + sum_k s_jk^2 c_jk^2``:
+        two matrix products instead of a ``[..., N, d]`` difference tensor
+        (6.5x faster forward and backward at batch 256, d = 23, N = 64; the
+        same values to float32 rounding, see ``docs/approximators.md``).
+        """
+        s2 = self.scales.square()  # [N, d]
+        s2c = s2 * self.centers
+        sq_dist = (x * x) @ s2.T - 2 * (x @ s2c.T) + (s2c * self.centers).sum(-1)
+        return -sq_dist.clamp_min(0.0)  # rounding can make a distance of ~0 slightly negative
 
     def bases(self, *inputs: torch.Tensor) -> torch.Tensor:
         """The normalized bases ``b(x)``, shape ``[..., N]``; they sum to 1."""
