@@ -8,6 +8,7 @@ networks, torchrl defaults) on the paper's (400, 300) networks, measured in
 the same run, for the ratio.
 
     python bench/bench_scaling.py --frames 300 --updates-per-frame 1
+    python bench/bench_scaling.py --frames 300 --compile   # also torch.compile ours and the reference
 
 Target (issue 6): the six-module loop costs <= 3x the single-module torchrl SAC loop per env step.
 """
@@ -32,9 +33,10 @@ warnings.filterwarnings("ignore")
 SUBSETS = {1: PAPER_MODULES[:1], 2: PAPER_MODULES[:2], 4: PAPER_MODULES[:4], 6: PAPER_MODULES}
 
 
-def crail_loop(m: int, args) -> float:
+def crail_loop(m: int, args, compile: bool = False) -> float:
     env = make_env("halfcheetah", seed=0)
-    crail = CRAIL.build(list(SUBSETS[m]), 17, env.full_action_spec["action"], beta=0.05, bc_coef=0.1, seq_len=args.seq_len)
+    crail = CRAIL.build(list(SUBSETS[m]), 17, env.full_action_spec["action"], beta=0.05, bc_coef=0.1, seq_len=args.seq_len,
+                        compile=compile)
     transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len)
 
     def update():
@@ -43,7 +45,7 @@ def crail_loop(m: int, args) -> float:
     return _loop(env, crail.mixture, transitions, update, args)
 
 
-def torchrl_sac_loop(args) -> float:
+def torchrl_sac_loop(args, compile: bool = False) -> float:
     env = make_env("halfcheetah", seed=0)
     spec = env.full_action_spec["action"]
     actor_net = nn.Sequential(MLP(in_features=17, out_features=12, num_cells=[400, 300], activation_class=nn.ReLU),
@@ -58,9 +60,14 @@ def torchrl_sac_loop(args) -> float:
     opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
     transitions, _ = make_replay_buffers(100_000, args.batch, 1, 1)
 
+    def losses(batch):
+        out = loss(batch)
+        return out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+
+    losses = torch.compile(losses) if compile else losses
+
     def update():
-        out = loss(transitions.sample())
-        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+        total = losses(transitions.sample())
         opt.zero_grad()
         total.backward()
         opt.step()
@@ -98,22 +105,32 @@ def main():
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--modules", type=int, nargs="+", default=[1, 2, 4, 6], help="values of M")
     parser.add_argument("--keep-denormals", action="store_true", help="do not flush denormal floats to zero")
+    parser.add_argument("--compile", action="store_true", help="also run both loops with torch.compile'd losses")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(not args.keep_denormals)  # as the recipe does
     torch.manual_seed(0)
     ref = torchrl_sac_loop(args)
-    rows = [(m, crail_loop(m, args)) for m in args.modules]
+    rows = [(m, False, crail_loop(m, args)) for m in args.modules]
+    if args.compile:
+        ref_compiled = torchrl_sac_loop(args, compile=True)
+        rows += [(m, True, crail_loop(m, args, compile=True)) for m in args.modules]
     ref_after = torchrl_sac_loop(args)  # again, to see the drift of a shared machine
     print(f"HalfCheetah-v5, {args.updates_per_frame} updates/frame, batch {args.batch}, T={args.seq_len}, "
           f"K={args.num_sequences}, {args.threads} thread(s), {args.frames} timed frames, "
           f"flush denormals={not args.keep_denormals}")
     print(f"torchrl SACLoss single-module loop: {ref:.1f} steps/s (before), {ref_after:.1f} (after)")
     base = (ref + ref_after) / 2
-    print(f"{'M':>3}{'modules':>60}{'steps/s':>10}{'cost vs torchrl SAC':>22}")
-    for m, sps in rows:
-        print(f"{m:>3}{', '.join(SUBSETS[m]):>60}{sps:>10.1f}{base / sps:>21.2f}x")
-
+    header = f"{'M':>3}{'modules':>60}{'compiled':>10}{'steps/s':>10}{'cost vs torchrl SAC':>22}"
+    if args.compile:
+        print(f"torchrl SACLoss single-module loop, compiled loss: {ref_compiled:.1f} steps/s")
+        header += f"{'vs compiled torchrl SAC':>26}"
+    print(header)
+    for m, compiled, sps in rows:
+        line = f"{m:>3}{', '.join(SUBSETS[m]):>60}{'yes' if compiled else 'no':>10}{sps:>10.1f}{base / sps:>21.2f}x"
+        if args.compile:
+            line += f"{ref_compiled / sps:>25.2f}x"
+        print(line)
 
 if __name__ == "__main__":
     main()

@@ -146,3 +146,39 @@ def test_state_dict_round_trip():
     wrong, _, _ = _setup(["sac-rbf"])
     with pytest.raises(ValueError, match="checkpoint holds modules"):
         wrong.load_state_dict(state)
+
+
+def test_one_module_batch_writes_do_not_reach_the_next_module():
+    # SACLoss writes the actor's loc/scale (with their graph) and td_error into its input
+    crail, transitions, sequences = _setup(["sac-rbf", "dpg-rbf"], bc_coef=0.5)
+    batch = transitions.sample()
+    keys = set(batch.keys(True, True))
+    crail.update(batch, None)
+    assert set(batch.keys(True, True)) == keys
+
+
+def test_compiled_update_matches_eager():
+    """compile=True gives the eager update's losses and parameters (same random draws)."""
+    import torch._inductor.config as inductor_config
+
+    modules = ["sac-rbf", "reinforce-rbf"]
+    torch.manual_seed(0)
+    eager, transitions, sequences = _setup(modules, bc_coef=0.5)
+    torch.manual_seed(0)
+    compiled, _, _ = _setup(modules, bc_coef=0.5, compile=True)
+    compiled.load_state_dict(eager.state_dict())
+    batches = [(transitions.sample(), sequences.sample()) for _ in range(2)]
+    with inductor_config.patch(fallback_random=True):  # the same random numbers as eager
+        for t, s in batches:
+            torch.manual_seed(1)
+            out_e = eager.update(t, s)
+            torch.manual_seed(1)
+            out_c = compiled.update(t, s)
+            for name in modules:
+                name = name.replace("-", "_")
+                for term in ("loss_actor", "loss_bc"):
+                    torch.testing.assert_close(out_c[name][term], out_e[name][term], rtol=1e-4, atol=1e-5)
+    for name, m in eager.modules.items():
+        for (k, p_e), p_c in zip(m.loss.named_parameters(), compiled.modules[name].loss.parameters()):
+            torch.testing.assert_close(p_c, p_e, rtol=1e-4, atol=1e-5, msg=f"{name}.{k}")
+        assert compiled.modules[name].num_updates == 2

@@ -352,3 +352,58 @@ def test_reinforce_input_errors():
         _make("reinforce", baseline="learned")
     with pytest.raises(ValueError, match=r"\[B, T\]"):
         _make("reinforce")(transitions())
+
+
+def _seq_batch(B=4, T=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": torch.randn(B, T, OBS, generator=g),
+            "action": torch.rand(B, T, ACT, generator=g) * 2 - 1,
+            "action_log_prob": torch.randn(B, T, generator=g),
+            ("next", "reward"): torch.randn(B, T, 1, generator=g),
+            ("next", "done"): torch.zeros(B, T, 1, dtype=torch.bool),
+        },
+        [B, T],
+    )
+
+
+@pytest.mark.parametrize("cls", ["sac", "ddpg", "reinforce"])
+@pytest.mark.parametrize("preset", ["NN", "RBF"])
+def test_bc_gradient_shared_with_the_loss_equals_a_separate_policy_pass(cls, preset):
+    """The losses reuse their own policy forward for the BC term; the gradient is
+    that of bc_coef * -mean log pi(u_bc|x) computed with a separate actor pass."""
+    kind = "deterministic" if cls == "ddpg" else "stochastic"
+    actor = make_actor(preset, kind, OBS, SPEC)
+    with torch.no_grad():  # RBF outputs start at 0: make the mean depend on x
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    if cls == "sac":
+        loss = SACBCLoss(actor, make_critic(preset, "Q", OBS, ACT), make_critic(preset, "V", OBS), bc_coef=0.7)
+    elif cls == "ddpg":
+        loss = DDPGBCLoss(actor, make_critic(preset, "Q", OBS, ACT), bc_coef=0.7)
+    else:
+        loss = ISReinforceLoss(actor, make_critic(preset, "V", OBS), bc_coef=0.7)
+    data = transitions() if cls != "reinforce" else _seq_batch()
+    data["bc_action"] = torch.rand(*data.shape, ACT, generator=torch.Generator().manual_seed(3)) * 1.8 - 0.9
+    params = [p for p in loss.parameters() if p.requires_grad]
+
+    def grads(bc_coef):
+        loss.bc_coef = bc_coef
+        torch.manual_seed(1)
+        out = loss(data.clone())
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        return out, torch.autograd.grad(total, params, allow_unused=True)
+
+    out, shared = grads(0.7)
+    _, base = grads(0.0)
+    with loss.actor_network_params.to_module(loss.actor_network):
+        cross_entropy = -actor.log_density(data, data["bc_action"]).mean()
+    bc = torch.autograd.grad(0.7 * cross_entropy, params, allow_unused=True)
+    torch.testing.assert_close(out["bc_cross_entropy"], cross_entropy.detach())
+    for g, g0, gbc in zip(shared, base, bc):
+        expected = None if g0 is None and gbc is None else (0 if g0 is None else g0) + (0 if gbc is None else gbc)
+        if expected is None:
+            assert g is None
+        else:
+            torch.testing.assert_close(g, expected, rtol=1e-4, atol=1e-5 * max(1.0, expected.abs().max().item()))

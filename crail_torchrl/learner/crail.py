@@ -10,7 +10,7 @@ from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
-from crail_torchrl.learner.module import ALGORITHMS, LearningModule
+from crail_torchrl.learner.module import ALGORITHMS, LearningModule, compile_per_instance
 from crail_torchrl.modules import MixtureActor, StochasticActor, make_actor, make_critic
 from crail_torchrl.networks import PRESETS
 from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
@@ -56,10 +56,11 @@ class CRAIL:
         seq_len (int): T, the sequence length of the REINFORCE data.
     """
 
-    def __init__(self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int):
+    def __init__(self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int, compile: bool = False):
         self.modules = {m.name: m for m in modules}
         self.mixture = mixture
         self.seq_len = int(seq_len)
+        self._sample_bc = compile_per_instance(self._sample_behaviour) if compile else self._sample_behaviour
 
     @classmethod
     def build(
@@ -81,6 +82,7 @@ class CRAIL:
         reinforce_kwargs: Mapping | None = None,
         fixed_value_preset: str = "NN",
         max_grad_norm: float | None = None,
+        compile: bool = False,
     ) -> "CRAIL":
         """Builds the modules from a short description.
 
@@ -109,6 +111,8 @@ class CRAIL:
             reinforce_kwargs (mapping): extra ``ISReinforceLoss`` arguments
                 (``weighting``, ``truncation``, ``baseline``).
             max_grad_norm (float, optional): gradient clipping for every module.
+            compile (bool): ``torch.compile`` every module's loss and the
+                mixture's BC sampling (see ``LearningModule``). Defaults to ``False``.
 
         Examples:
             >>> from torchrl.data import Bounded
@@ -161,7 +165,8 @@ class CRAIL:
                 updater = SoftUpdate(loss, tau=tau)
             learning.append(
                 LearningModule(
-                    name, algorithm, actor, loss, torch.optim.Adam(loss.parameters(), lr=lrs[algorithm], fused=True), updater, max_grad_norm
+                    name, algorithm, actor, loss, torch.optim.Adam(loss.parameters(), lr=lrs[algorithm], fused=True), updater, max_grad_norm,
+                    compile,
                 )
             )
         for name, policy in (fixed or {}).items():
@@ -171,7 +176,10 @@ class CRAIL:
                 policy, make_critic(fixed_value_preset, "V", obs_dim), gamma=gamma, bc_coef=0.0, **reinforce_kwargs
             )
             learning.append(
-                LearningModule(name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=lrs["fixed"], fused=True), None, max_grad_norm)
+                LearningModule(
+                    name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=lrs["fixed"], fused=True), None,
+                    max_grad_norm, compile,
+                )
             )
         if not learning:
             raise ValueError("CRAIL needs at least one module.")
@@ -193,7 +201,7 @@ class CRAIL:
         for m in learning:
             if m.algorithm != "fixed":
                 m.loss.set_behaviour_policy(bc_target)
-        return cls(learning, mixture, seq_len)
+        return cls(learning, mixture, seq_len, compile)
 
     # ------------------------------------------------------------------ training
     @property
@@ -252,13 +260,16 @@ class CRAIL:
             return batch
         keys = users[0].loss.tensor_keys
         sampler = users[0].loss.behaviour_policy
-        td = batch.select(*sampler.in_keys, strict=False).clone(False)
+        action, log_prob = self._sample_bc(sampler, batch.select(*sampler.in_keys, strict=False).clone(False))
+        batch = batch.clone(False)
+        batch.set(keys.bc_action, action)
+        batch.set(keys.bc_log_prob, log_prob)
+        return batch
+
+    def _sample_behaviour(self, sampler, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         with set_exploration_type(ExplorationType.RANDOM):
             td = sampler(td)
-        batch = batch.clone(False)
-        batch.set(keys.bc_action, td.get("action"))
-        batch.set(keys.bc_log_prob, td.get("action_log_prob"))
-        return batch
+        return td.get("action"), td.get("action_log_prob")
 
     def _as_sequences(self, batch: TensorDictBase) -> TensorDictBase:
         if batch.ndim == 2:

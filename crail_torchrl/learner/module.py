@@ -1,16 +1,30 @@
 """One CRAIL learning module: its actor, its loss, its optimiser and its target updater."""
 from __future__ import annotations
 
+import types
 from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import LossModule, SoftUpdate
 
-__all__ = ["ALGORITHMS", "LearningModule", "NonFiniteLossError"]
+__all__ = ["ALGORITHMS", "LearningModule", "NonFiniteLossError", "compile_per_instance"]
 
 # algorithm -> which view of the replay data it trains on
 ALGORITHMS = {"sac": "transitions", "dpg": "transitions", "reinforce": "sequences", "fixed": "sequences"}
+
+
+def compile_per_instance(method):
+    """``torch.compile`` of a bound method, with a compile cache of its own.
+
+    ``torch.compile`` caches by code object, which all instances share: six
+    modules would recompile one another's graphs and reach dynamo's recompile
+    limit (8), after which it silently runs eagerly. A copy of the code object
+    gives each instance its own cache.
+    """
+    f = method.__func__
+    own = types.FunctionType(f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__)
+    return torch.compile(types.MethodType(own, method.__self__))
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -37,6 +51,11 @@ class LearningModule:
         optimizer (torch.optim.Optimizer): over ``loss.parameters()``.
         target_updater (SoftUpdate, optional): stepped after every update.
         max_grad_norm (float, optional): gradient clipping. Defaults to ``None``.
+        compile (bool): run the loss's forward (and so its backward) through
+            ``torch.compile``. The first update compiles (tens of seconds on
+            a CPU); later ones are faster (``docs/results.md``). The
+            optimiser step, the finiteness check and the target update stay
+            eager. Defaults to ``False``.
     """
 
     name: str
@@ -46,11 +65,13 @@ class LearningModule:
     optimizer: torch.optim.Optimizer
     target_updater: SoftUpdate | None = None
     max_grad_norm: float | None = None
+    compile: bool = False
     num_updates: int = field(default=0)
 
     def __post_init__(self):
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"Unknown algorithm {self.algorithm!r}; valid algorithms: {list(ALGORITHMS)}.")
+        self._losses = compile_per_instance(self._loss_terms) if self.compile else self._loss_terms
 
     @property
     def data(self) -> str:
@@ -68,18 +89,24 @@ class LearningModule:
             keys = [k for k in keys if k == "loss_value"]  # the policy is fixed: only V is trained
         return keys
 
+    def _loss_terms(self, batch: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
+        """The loss's output and the sum of the terms this module trains on (what ``compile`` compiles)."""
+        out = self.loss(batch)
+        return out, sum(out[t] for t in self.terms(out))
+
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One gradient step on ``batch``; returns the loss terms and diagnostics (detached).
 
         Raises:
             NonFiniteLossError: if a term is NaN or infinite; nothing is updated then.
         """
-        out = self.loss(batch)
-        terms = self.terms(out)
-        for term in terms:
+        # A shallow copy: torchrl's losses write into their input (SACLoss
+        # writes the actor's "loc" and "scale", with their graph, and
+        # "td_error"), which must not leak into the next module's batch.
+        out, total = self._losses(batch.clone(False))
+        for term in self.terms(out):
             if not torch.isfinite(out[term]).all():
                 raise NonFiniteLossError(self.name, term, out[term].detach())
-        total = sum(out[t] for t in terms)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         if self.max_grad_norm is not None:

@@ -57,5 +57,8 @@ def squashed_normal_log_prob(
 
 def squashed_normal_sample(loc: torch.Tensor, scale: torch.Tensor | float, generator=None) -> torch.Tensor:
     """Draws ``tanh(loc + scale * noise)`` (differentiable in ``loc`` and ``scale``)."""
-    noise = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device, generator=generator)
+    if generator is None:
+        noise = torch.randn_like(loc)  # the same draws; torch.compile cannot trace generator=None
+    else:
+        noise = torch.randn(loc.shape, dtype=loc.dtype, device=loc.device, generator=generator)
     return torch.tanh(loc + scale * noise)

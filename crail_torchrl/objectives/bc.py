@@ -30,7 +30,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from crail_torchrl.modules.densities import ACTION_EPS, squashed_normal_log_prob
 from crail_torchrl.utils import check_coef
 
-__all__ = ["BehaviourCloningMixin", "actor_log_density", "check_coef"]
+__all__ = ["BehaviourCloningMixin", "actor_log_density", "actor_log_density_and_params", "check_coef"]
 
 
 def actor_log_density(actor, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
@@ -42,11 +42,19 @@ def actor_log_density(actor, tensordict: TensorDictBase, action: torch.Tensor) -
     evaluated through ``get_dist(...).log_prob`` with the action clamped
     strictly inside (-1, 1).
     """
+    return actor_log_density_and_params(actor, tensordict, action)[0]
+
+
+def actor_log_density_and_params(actor, tensordict: TensorDictBase, action: torch.Tensor):
+    """:func:`actor_log_density` and the actor's pre-tanh ``(loc, scale)``, flattened to
+    ``[N, d]`` for the BC term (``None`` for an actor without ``dist_params``)."""
     if hasattr(actor, "dist_params"):
         loc, scale = actor.dist_params(tensordict)
-        return squashed_normal_log_prob(loc, scale, action)
+        d = loc.shape[-1]
+        flat = (loc.reshape(-1, d), scale.reshape(-1, d) if torch.is_tensor(scale) else scale)
+        return squashed_normal_log_prob(loc, scale, action), flat
     dist = actor.get_dist(tensordict)
-    return dist.log_prob(action.clamp(-1 + ACTION_EPS, 1 - ACTION_EPS))
+    return dist.log_prob(action.clamp(-1 + ACTION_EPS, 1 - ACTION_EPS)), None
 
 
 class BehaviourCloningMixin:
@@ -106,13 +114,17 @@ class BehaviourCloningMixin:
             f"or put behaviour actions under {keys.bc_action!r} in the batch."
         )
 
-    def bc_term(self, states: TensorDictBase, actor, actor_params) -> dict[str, torch.Tensor]:
+    def bc_term(self, states: TensorDictBase, actor, actor_params, dist_params=None) -> dict[str, torch.Tensor]:
         """The weighted BC loss and its diagnostics.
 
         Args:
             states (TensorDictBase): replay states (batch ``[*batch]``).
             actor: the module's actor (stateless copy inside the loss).
             actor_params (TensorDictParams): the parameters to evaluate it with.
+            dist_params (tuple, optional): the actor's pre-tanh ``(loc, scale)``
+                at ``states`` (batch ``[*batch, d]``), already computed (with their graph) by the
+                loss's own term; saves a second forward and backward of the
+                policy. Without it the actor is run again.
 
         Returns:
             a dict with ``"loss_bc"`` = ``bc_coef * KL`` (or ``bc_coef *``
@@ -120,8 +132,11 @@ class BehaviourCloningMixin:
             ``"bc_cross_entropy"`` and, when known, ``"bc_kl"``.
         """
         action, behaviour_log_prob = self._bc_targets(states)
-        with actor_params.to_module(actor, preserve_module_state=False):
-            log_prob = actor_log_density(actor, states, action.detach())
+        if dist_params is not None:
+            log_prob = squashed_normal_log_prob(*dist_params, action.detach())
+        else:
+            with actor_params.to_module(actor, preserve_module_state=False):
+                log_prob = actor_log_density(actor, states, action.detach())
         cross_entropy = -log_prob.mean()
         out = {"bc_cross_entropy": cross_entropy.detach()}
         if behaviour_log_prob is not None:
@@ -132,14 +147,17 @@ class BehaviourCloningMixin:
         out["loss_bc"] = self.bc_coef * kl
         return out
 
-    def add_bc_term(self, out: TensorDictBase, states: TensorDictBase) -> TensorDictBase:
+    def add_bc_term(self, out: TensorDictBase, states: TensorDictBase, dist_params=None) -> TensorDictBase:
         """Adds :meth:`bc_term` of the loss's own actor to the loss output ``out``.
 
         With ``bc_coef == 0`` nothing is computed and ``loss_bc`` is a constant 0,
-        so the loss is exactly its base algorithm.
+        so the loss is exactly its base algorithm. ``dist_params``: see :meth:`bc_term`.
         """
-        if self.bc_coef > 0:
-            out.update(self.bc_term(states, self.actor_network, self.actor_network_params))
-        else:
-            out.set("loss_bc", torch.zeros((), device=out["loss_actor"].device))
+        out.update(self.bc_outputs(states, dist_params, out["loss_actor"].device))
         return out
+
+    def bc_outputs(self, states: TensorDictBase, dist_params=None, device=None) -> dict[str, torch.Tensor]:
+        """:meth:`bc_term` of the loss's own actor, or ``{"loss_bc": 0}`` when ``bc_coef == 0``."""
+        if self.bc_coef > 0:
+            return self.bc_term(states, self.actor_network, self.actor_network_params, dist_params)
+        return {"loss_bc": torch.zeros((), device=device)}

@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import DDPGLoss
 
+from crail_torchrl.modules.actors import DeterministicActor
 from crail_torchrl.objectives.bc import BehaviourCloningMixin
 from crail_torchrl.objectives.state_value import LossStateValue
 
@@ -96,8 +97,29 @@ class DDPGBCLoss(BehaviourCloningMixin, DDPGLoss):
         super().__init__(actor_network, value_network, **kwargs)
         self._init_bc(bc_coef, behaviour_policy, bc_num_samples)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.add_bc_term(super().forward(tensordict), tensordict)
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``DDPGLoss.loss_actor`` (Eq. 10, ``-Q(x, mu(x))``) plus the BC term (Eq. 6) in its metadata.
+
+        The same steps as torchrl's, keeping the actor's pre-tanh ``loc`` for
+        the BC term: one policy forward and backward instead of two. With
+        ``bc_coef=0`` the result is exactly ``DDPGLoss``'s (tested).
+        """
+        weights = self._maybe_get_priority_weight(tensordict)
+        td_copy = tensordict.select(*self.actor_in_keys, *self.value_exclusive_keys, strict=False).detach()
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            td_copy = self.actor_network(td_copy)
+        dist_params = None
+        if isinstance(self.actor_network, DeterministicActor):
+            dist_params = (td_copy.get("loc"), self.actor_network.exploration_scale)
+        with self._cached_detached_value_params.to_module(self.value_network, preserve_module_state=False):
+            td_copy = self.value_network(td_copy)
+        loss_actor = -td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)
+        loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
+        self._clear_weakrefs(
+            tensordict, loss_actor, "value_network_params", "target_value_network_params",
+            "target_actor_network_params", "actor_network_params",
+        )
+        return loss_actor, self.bc_outputs(tensordict, dist_params, loss_actor.device)
 
     @torch.no_grad()
     def state_value(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from crail_torchrl.objectives.bc import BehaviourCloningMixin, actor_log_density
+from crail_torchrl.objectives.bc import BehaviourCloningMixin, actor_log_density_and_params
 from crail_torchrl.utils import check_coef
 from crail_torchrl.objectives.state_value import LossStateValue
 
@@ -196,7 +196,8 @@ class ISReinforceLoss(BehaviourCloningMixin, LossModule):
         discount = self.gamma ** torch.arange(T, dtype=reward.dtype, device=reward.device)
 
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            log_pi = actor_log_density(self.actor_network, tensordict, tensordict.get(keys.action))
+            # (loc, scale) are shared with the BC term: one policy forward and backward, not two
+            log_pi, dist_params = actor_log_density_and_params(self.actor_network, tensordict, tensordict.get(keys.action))
         log_pi = log_pi.reshape(B, T)
         log_step_ratio = (log_pi.detach() - tensordict.get(keys.behaviour_log_prob).reshape(B, T)) * maskf
 
@@ -234,7 +235,7 @@ class ISReinforceLoss(BehaviourCloningMixin, LossModule):
             "return_mean": returns.mean(),
             "baseline": b.mean() if b.ndim else b,
         }
-        return self.add_bc_term(TensorDict(out, batch_size=[]), tensordict.reshape(-1))
+        return self.add_bc_term(TensorDict(out, batch_size=[]), tensordict.reshape(-1), dist_params)
 
     @torch.no_grad()
     def state_value(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 
+from crail_torchrl.modules.actors import StochasticActor
 from crail_torchrl.objectives.bc import BehaviourCloningMixin
 from crail_torchrl.objectives.state_value import LossStateValue
 
@@ -112,7 +113,20 @@ class SACBCLoss(BehaviourCloningMixin, SACLoss):
         SACLoss.out_keys.fset(self, values)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.add_bc_term(super().forward(tensordict), tensordict)
+        out = super().forward(tensordict)
+        return self.add_bc_term(out, tensordict, self._actor_dist_params(tensordict))
+
+    def _actor_dist_params(self, tensordict: TensorDictBase):
+        """The actor's ``(loc, scale)`` at the batch states, with their graph, if ``SACLoss.actor_loss``
+        left them in ``tensordict`` (``get_dist`` runs the actor in place); else ``None`` and the BC
+        term runs the actor again. Sharing them saves one policy forward and backward."""
+        if not (isinstance(self.actor_network, StochasticActor) and torch.is_grad_enabled()):
+            return None
+        loc_key, scale_key = self.actor_network.module[0].out_keys
+        loc, scale = tensordict.get(loc_key, None), tensordict.get(scale_key, None)
+        if loc is None or scale is None or loc.grad_fn is None or loc.shape[:-1] != tensordict.shape:
+            return None
+        return loc, scale
 
     @torch.no_grad()
     def state_value(self, tensordict: TensorDictBase, num_samples: int = 4) -> torch.Tensor:
