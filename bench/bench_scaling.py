@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from statistics import median
 import warnings
 
 import torch
@@ -105,32 +106,38 @@ def main():
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--modules", type=int, nargs="+", default=[1, 2, 4, 6], help="values of M")
     parser.add_argument("--keep-denormals", action="store_true", help="do not flush denormal floats to zero")
-    parser.add_argument("--compile", action="store_true", help="also run both loops with torch.compile'd losses")
+    parser.add_argument("--compile", action="store_true", help="also run our loop with compile=True")
+    parser.add_argument("--compile-reference", action="store_true", help="also run the torchrl loop with a compiled loss")
+    parser.add_argument("--rounds", type=int, default=1, help="repeats; each run is paired with a reference run next to it")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(not args.keep_denormals)  # as the recipe does
     torch.manual_seed(0)
-    ref = torchrl_sac_loop(args)
-    rows = [(m, False, crail_loop(m, args)) for m in args.modules]
-    if args.compile:
-        ref_compiled = torchrl_sac_loop(args, compile=True)
-        rows += [(m, True, crail_loop(m, args, compile=True)) for m in args.modules]
-    ref_after = torchrl_sac_loop(args)  # again, to see the drift of a shared machine
+    configs = [(m, False) for m in args.modules] + ([(m, True) for m in args.modules] if args.compile else [])
+    # A shared machine drifts over minutes: every run is timed right after a
+    # reference run, and the cost is the median over rounds of those paired ratios.
+    sps = {c: [] for c in configs}
+    ratios = {c: [] for c in configs}
+    refs, refs_compiled = [], []
+    for _ in range(args.rounds):
+        for m, compiled in configs:
+            ref = torchrl_sac_loop(args)
+            refs.append(ref)
+            sps[m, compiled].append(crail_loop(m, args, compile=compiled))
+            ratios[m, compiled].append(ref / sps[m, compiled][-1])
+        if args.compile_reference:
+            refs_compiled.append(torchrl_sac_loop(args, compile=True))
     print(f"HalfCheetah-v5, {args.updates_per_frame} updates/frame, batch {args.batch}, T={args.seq_len}, "
           f"K={args.num_sequences}, {args.threads} thread(s), {args.frames} timed frames, "
-          f"flush denormals={not args.keep_denormals}")
-    print(f"torchrl SACLoss single-module loop: {ref:.1f} steps/s (before), {ref_after:.1f} (after)")
-    base = (ref + ref_after) / 2
-    header = f"{'M':>3}{'modules':>60}{'compiled':>10}{'steps/s':>10}{'cost vs torchrl SAC':>22}"
-    if args.compile:
-        print(f"torchrl SACLoss single-module loop, compiled loss: {ref_compiled:.1f} steps/s")
-        header += f"{'vs compiled torchrl SAC':>26}"
-    print(header)
-    for m, compiled, sps in rows:
-        line = f"{m:>3}{', '.join(SUBSETS[m]):>60}{'yes' if compiled else 'no':>10}{sps:>10.1f}{base / sps:>21.2f}x"
-        if args.compile:
-            line += f"{ref_compiled / sps:>25.2f}x"
-        print(line)
+          f"flush denormals={not args.keep_denormals}, {args.rounds} round(s)")
+    print(f"torchrl SACLoss single-module loop: median {median(refs):.1f} steps/s, range {min(refs):.1f} to {max(refs):.1f}")
+    if refs_compiled:
+        print(f"torchrl SACLoss single-module loop, compiled loss: median {median(refs_compiled):.1f} steps/s")
+    print(f"{'M':>3}  {'modules':<62}{'compiled':>9}{'steps/s':>9}{'cost vs torchrl SAC (median, range)':>38}")
+    for (m, compiled), r in ratios.items():
+        print(f"{m:>3}  {', '.join(SUBSETS[m]):<62}{'yes' if compiled else 'no':>9}{median(sps[m, compiled]):>9.1f}"
+              f"{median(r):>17.2f}x ({min(r):.2f} to {max(r):.2f})")
+
 
 if __name__ == "__main__":
     main()

@@ -58,6 +58,8 @@ def validate(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{key} must be a positive integer, got {value!r}.")
+    if not isinstance(cfg.compile, bool):
+        raise ValueError(f"compile must be true or false, got {cfg.compile!r}.")
     if cfg.eval.episodes < 0:
         raise ValueError(f"eval.episodes must be >= 0, got {cfg.eval.episodes!r}.")
     if not cfg.collector.updates_per_frame >= 0:
@@ -93,7 +95,7 @@ def build(cfg: DictConfig):
         lr={"sac": agent.lr_sac, "dpg": agent.lr_dpg, "reinforce": agent.lr_reinforce, "fixed": agent.lr_fixed},
         sac_kwargs={"num_qvalue_nets": agent.num_qvalue_nets},
         reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation},
-        max_grad_norm=agent.max_grad_norm,
+        max_grad_norm=agent.max_grad_norm, compile=cfg.compile,
     )
     if exp.weighting == "truncated":  # CLIS's ratio pi_i / pi_selected
         for m in crail.modules.values():

@@ -136,6 +136,7 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_p
         ("experiment.module=sac-mlp", "Unknown module 'sac-mlp'; valid modules"),
         ("collector.total_frames=-5", "collector.total_frames must be a positive integer, got -5"),
         ("logger.backend=mlflow", "Unknown logger 'mlflow'"),
+        ("compile=maybe", "compile must be true or false, got 'maybe'"),
     ],
 )
 def test_bad_overrides_fail_at_start_up(tmp_path, override, message):

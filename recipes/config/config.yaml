@@ -58,6 +58,8 @@ mass_change:                 # section 4.2: scale one body's mass at a frame
   scale: 3.0
 
 threads: 1                   # torch intra-op threads
+compile: false               # torch.compile every module's loss and the BC sampling (a few minutes
+                             # of compilation first, then ~1.4x faster updates: docs/results.md)
 
 hydra:
   run:
