@@ -182,3 +182,28 @@ def test_compiled_update_matches_eager():
         for (k, p_e), p_c in zip(m.loss.named_parameters(), compiled.modules[name].loss.parameters()):
             torch.testing.assert_close(p_c, p_e, rtol=1e-4, atol=1e-5, msg=f"{name}.{k}")
         assert compiled.modules[name].num_updates == 2
+
+
+def test_bc_targets_for_both_batches_in_one_mixture_call():
+    crail, transitions, sequences = _setup(["sac-rbf", "reinforce-rbf"], bc_coef=1.0)
+    t, s = transitions.sample(), sequences.sample()
+    calls = []
+    sampler = crail.modules["sac_rbf"].loss.behaviour_policy
+    hook = sampler.register_forward_hook(lambda mod, args, out: calls.append(out.shape))
+    try:
+        t2, s2 = crail.add_bc_targets([t, s], ["transitions", "sequences"])
+    finally:
+        hook.remove()
+    assert calls == [torch.Size([t.numel() + s.numel()])]
+    for before, after in ((t, t2), (s, s2)):
+        assert "bc_action" not in before.keys()  # the inputs are not modified
+        assert after["bc_action"].shape == before["action"].shape
+        assert after["bc_action_log_prob"].shape == before.shape
+        # each target is a mixture action with its log pi_bar: check it at the batch's own states
+        torch.testing.assert_close(
+            crail.mixture.log_prob(after, after["bc_action"]), after["bc_action_log_prob"], rtol=1e-5, atol=1e-5
+        )
+    # one batch alone, and a batch no loss needs
+    assert "bc_action" in crail.add_bc_targets(t, "transitions").keys()
+    crail.bc_coef = 0.0
+    assert crail.add_bc_targets(t, "transitions") is t

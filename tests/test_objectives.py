@@ -407,3 +407,43 @@ def test_bc_gradient_shared_with_the_loss_equals_a_separate_policy_pass(cls, pre
             assert g is None
         else:
             torch.testing.assert_close(g, expected, rtol=1e-4, atol=1e-5 * max(1.0, expected.abs().max().item()))
+
+
+@pytest.mark.parametrize("cls", ["sac", "ddpg", "reinforce"])
+@pytest.mark.parametrize("preset", ["NN", "RBF"])
+def test_state_value_shortcut_equals_the_loss_path(cls, preset):
+    """state_value calls the caller's networks directly while they hold the loss's tensors;
+    it must equal the loss's stateless copy under to_module, also after training steps."""
+    import copy
+
+    kind = "deterministic" if cls == "ddpg" else "stochastic"
+    actor = make_actor(preset, kind, OBS, SPEC)
+    if cls == "sac":
+        loss = SACBCLoss(actor, make_critic(preset, "Q", OBS, ACT), make_critic(preset, "V", OBS))
+    elif cls == "ddpg":
+        loss = DDPGBCLoss(actor, make_critic(preset, "Q", OBS, ACT))
+    else:
+        loss = ISReinforceLoss(actor, make_critic(preset, "V", OBS))
+    with torch.no_grad():  # as an optimiser would: in place
+        for p in loss.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    td = transitions()
+
+    def slow(loss):
+        if cls == "ddpg":
+            x = td.select("observation")
+            with loss.actor_network_params.to_module(loss.actor_network):
+                x = loss.actor_network(x)
+            with loss.value_network_params.to_module(loss.value_network):
+                return loss.value_network(x)["state_action_value"]
+        with loss.value_network_params.to_module(loss.value_network):
+            return loss.value_network(td.select("observation"))["state_value"]
+
+    from crail_torchrl.objectives.state_value import shares_tensors
+
+    caller = loss.__dict__["_caller_networks"][1] if cls == "ddpg" else loss.__dict__["_caller_value_network"]
+    assert shares_tensors(caller, loss.value_network_params)  # the shortcut is taken
+    torch.testing.assert_close(loss.state_value(td), slow(loss))
+    # a deep copy no longer shares the RBF buffers' storage: the loss's own path, same values
+    twin = copy.deepcopy(loss)
+    torch.testing.assert_close(twin.state_value(td), slow(twin))

@@ -239,8 +239,7 @@ class CRAIL:
         Returns:
             name -> the module's loss terms and diagnostics.
         """
-        transitions = self.add_bc_targets(transitions, "transitions")
-        sequences = self.add_bc_targets(sequences, "sequences")
+        transitions, sequences = self.add_bc_targets([transitions, sequences], ["transitions", "sequences"])
         out = {}
         for name, module in self.modules.items():
             batch = transitions if module.data == "transitions" else sequences
@@ -249,21 +248,55 @@ class CRAIL:
         return out
 
     @torch.no_grad()
-    def add_bc_targets(self, batch: TensorDictBase | None, data: str) -> TensorDictBase | None:
+    def add_bc_targets(self, batch, data):
         """Samples u ~ pi_bar once at the states of ``batch``, for every loss that trains on it.
 
         One sample serves all the modules that share the batch (each BC
         estimate stays unbiased), instead of one mixture pass per module.
+        ``batch`` and ``data`` may also be lists (transitions and sequences,
+        say): the states of all the batches then go through the mixture in
+        one call, and a list of batches comes back.
+
+        Args:
+            batch (TensorDictBase, None, or a list of them): replay batches.
+            data (str or list of str): what each one is, ``"transitions"`` or
+                ``"sequences"``; it decides which losses use it.
+
+        Returns:
+            copies of the batches (shallow) holding ``bc_action`` and
+            ``bc_action_log_prob`` under each user's keys, or the batch as it
+            was when no loss needs BC targets from it.
         """
-        users = [m for m in self.modules.values() if m.data == data and m.algorithm != "fixed" and m.loss.bc_coef > 0]
-        if batch is None or not users:
-            return batch
-        keys = users[0].loss.tensor_keys
-        sampler = users[0].loss.behaviour_policy
-        action, log_prob = self._sample_bc(sampler, batch.select(*sampler.in_keys, strict=False).clone(False))
+        if not isinstance(batch, (list, tuple)):
+            return self.add_bc_targets([batch], [data])[0]
+        out, todo = list(batch), []
+        for i, (b, kind) in enumerate(zip(batch, data)):
+            users = [m for m in self.modules.values() if m.data == kind and m.algorithm != "fixed" and m.loss.bc_coef > 0]
+            if b is not None and users:
+                todo.append((i, users[0].loss.tensor_keys, users[0].loss.behaviour_policy))
+        if not todo:
+            return out
+        sampler = todo[0][2]
+        if any(t[2] is not sampler for t in todo):  # behaviour policies set by hand: one call each
+            for i, keys, policy in todo:
+                out[i] = self._set_bc_targets(out[i], keys, *self._sample_bc(policy, self._states(policy, out[i])))
+            return out
+        states = [self._states(sampler, out[i]) for i, _, _ in todo]
+        action, log_prob = self._sample_bc(sampler, torch.cat(states) if len(states) > 1 else states[0])
+        sizes = [s.numel() for s in states]
+        for (i, keys, _), a, lp in zip(todo, action.split(sizes), log_prob.split(sizes)):
+            out[i] = self._set_bc_targets(out[i], keys, a, lp)
+        return out
+
+    @staticmethod
+    def _states(sampler, batch: TensorDictBase) -> TensorDictBase:
+        return batch.select(*sampler.in_keys, strict=False).reshape(-1).clone(False)
+
+    @staticmethod
+    def _set_bc_targets(batch: TensorDictBase, keys, action: torch.Tensor, log_prob: torch.Tensor) -> TensorDictBase:
         batch = batch.clone(False)
-        batch.set(keys.bc_action, action)
-        batch.set(keys.bc_log_prob, log_prob)
+        batch.set(keys.bc_action, action.reshape(*batch.shape, *action.shape[1:]))
+        batch.set(keys.bc_log_prob, log_prob.reshape(batch.shape))
         return batch
 
     def _sample_behaviour(self, sampler, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:

@@ -12,7 +12,7 @@ from torchrl.objectives import DDPGLoss
 
 from crail_torchrl.modules.actors import DeterministicActor
 from crail_torchrl.objectives.bc import BehaviourCloningMixin
-from crail_torchrl.objectives.state_value import LossStateValue
+from crail_torchrl.objectives.state_value import LossStateValue, direct_output, shares_tensors
 
 __all__ = ["DDPGBCLoss"]
 
@@ -96,6 +96,8 @@ class DDPGBCLoss(BehaviourCloningMixin, DDPGLoss):
     ):
         super().__init__(actor_network, value_network, **kwargs)
         self._init_bc(bc_coef, behaviour_policy, bc_num_samples)
+        # for direct_output, not registered
+        self.__dict__["_caller_networks"] = (actor_network, value_network)
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``DDPGLoss.loss_actor`` (Eq. 10, ``-Q(x, mu(x))``) plus the BC term (Eq. 6) in its metadata.
@@ -124,6 +126,12 @@ class DDPGBCLoss(BehaviourCloningMixin, DDPGLoss):
     @torch.no_grad()
     def state_value(self, tensordict: TensorDictBase) -> torch.Tensor:
         """V_i(x) = Q_i(x, pi_i(x)) with the parameters being trained, shape ``[*batch, 1]``."""
+        actor, qvalue = self.__dict__["_caller_networks"]
+        if isinstance(actor, DeterministicActor) and shares_tensors(actor, self.actor_network_params):
+            action = torch.tanh(actor.dist_params(tensordict)[0])
+            value = direct_output(qvalue, self.value_network_params, tensordict, {actor.out_keys[1]: action})
+            if value is not None:
+                return value
         td = tensordict.select(*self.actor_in_keys, *self.value_exclusive_keys, strict=False)
         # the deterministic action pi_i(x), whatever the ambient exploration type
         with set_exploration_type(ExplorationType.DETERMINISTIC), self.actor_network_params.to_module(

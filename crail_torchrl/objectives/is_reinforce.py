@@ -12,7 +12,7 @@ from torchrl.objectives import LossModule
 
 from crail_torchrl.objectives.bc import BehaviourCloningMixin, actor_log_density_and_params
 from crail_torchrl.utils import check_coef
-from crail_torchrl.objectives.state_value import LossStateValue
+from crail_torchrl.objectives.state_value import LossStateValue, direct_output
 
 __all__ = ["ISReinforceLoss", "WEIGHTINGS", "BASELINES"]
 
@@ -152,6 +152,7 @@ class ISReinforceLoss(BehaviourCloningMixin, LossModule):
             raise ValueError(f"truncation (C) must be > 0, got {truncation!r}.")
         self.convert_to_functional(actor_network, "actor_network")
         self.convert_to_functional(value_network, "value_network")
+        self.__dict__["_caller_value_network"] = value_network  # for direct_output, not registered
         self.gamma = float(gamma)
         self.weighting = weighting
         self.log_truncation = math.log(truncation)
@@ -240,6 +241,9 @@ class ISReinforceLoss(BehaviourCloningMixin, LossModule):
     @torch.no_grad()
     def state_value(self, tensordict: TensorDictBase) -> torch.Tensor:
         """V_i(x) with the parameters being trained, shape ``[*batch, 1]``."""
+        value = direct_output(self.__dict__["_caller_value_network"], self.value_network_params, tensordict)
+        if value is not None:
+            return value
         td = tensordict.select(*self.value_network.in_keys, strict=False)
         with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
             return self.value_network(td).get(self.tensor_keys.value)

@@ -12,7 +12,7 @@ from torchrl.objectives import SACLoss
 
 from crail_torchrl.modules.actors import StochasticActor
 from crail_torchrl.objectives.bc import BehaviourCloningMixin
-from crail_torchrl.objectives.state_value import LossStateValue
+from crail_torchrl.objectives.state_value import LossStateValue, direct_output
 
 __all__ = ["SACBCLoss"]
 
@@ -102,6 +102,7 @@ class SACBCLoss(BehaviourCloningMixin, SACLoss):
     ):
         super().__init__(actor_network, qvalue_network, value_network, **kwargs)
         self._init_bc(bc_coef, behaviour_policy, bc_num_samples)
+        self.__dict__["_caller_value_network"] = value_network  # for direct_output, not registered
 
     @property
     def out_keys(self):
@@ -136,6 +137,9 @@ class SACBCLoss(BehaviourCloningMixin, SACLoss):
         estimated with ``num_samples`` actions.
         """
         if self._version == 1:
+            value = direct_output(self.__dict__["_caller_value_network"], self.value_network_params, tensordict)
+            if value is not None:
+                return value
             td = tensordict.select(*self.value_network.in_keys, strict=False)
             with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
                 return self.value_network(td).get(self.tensor_keys.value)
