@@ -115,7 +115,7 @@ class SACBCLoss(BehaviourCloningMixin, SACLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = super().forward(tensordict)
-        return self.add_bc_term(out, tensordict, self._actor_dist_params(tensordict))
+        return self.add_bc_term(out, tensordict, self._actor_dist_params(tensordict) if self.bc_coef > 0 else None)
 
     def _actor_dist_params(self, tensordict: TensorDictBase):
         """The actor's ``(loc, scale)`` at the batch states, with their graph, if ``SACLoss.actor_loss``
