@@ -207,3 +207,28 @@ def test_bc_targets_for_both_batches_in_one_mixture_call():
     assert "bc_action" in crail.add_bc_targets(t, "transitions").keys()
     crail.bc_coef = 0.0
     assert crail.add_bc_targets(t, "transitions") is t
+
+
+def test_compile_per_instance_keeps_one_cache_per_object():
+    """Objects sharing a method's code must not share dynamo's cache (and its recompile limit)."""
+    import torch._dynamo.config as dynamo_config
+
+    from crail_torchrl.learner.module import compile_per_instance
+
+    class Scaled:
+        def __init__(self, k):
+            self.k = k
+
+        def f(self, x):
+            return x * self.k
+
+    x = torch.ones(3)
+    with dynamo_config.patch(recompile_limit=1, fail_on_recompile_limit_hit=True):
+        for k in (2, 3, 4):
+            obj = Scaled(k)
+            torch.testing.assert_close(compile_per_instance(obj.f)(x), x * k)
+        torch._dynamo.reset()
+        with pytest.raises(Exception, match="recompile_limit|cache_size_limit"):  # the control: one shared cache
+            for k in (2, 3, 4):
+                torch.compile(Scaled(k).f)(x)
+    torch._dynamo.reset()
