@@ -293,7 +293,16 @@ def run(cfg: DictConfig) -> dict:
         counters["last_eval"] = counters["frames"]
     save_checkpoint(run_dir, crail, transitions, counters)
     weights = _final_weights(crail, transitions)
-    print_table(latest_eval, weights, modules)
+    print_table(latest_eval, weights, modules, {n: m.num_updates for n, m in crail.modules.items()})
+    idle = [n for n, m in crail.modules.items() if m.data == "sequences" and m.num_updates == 0]
+    if idle and counters["updates"] > 0:
+        warnings.warn(
+            f"modules {idle} were never updated: they train on sequences of agent.seq_len={cfg.agent.seq_len} steps "
+            f"of one trajectory, and no stored trajectory is that long yet (episodes end earlier on this task). "
+            f"Lower agent.seq_len, or see docs/results.md.",
+            UserWarning,
+            stacklevel=2,
+        )
     figures = make_figures(run_dir)
     return {"eval": latest_eval, "weights": weights, "frames": counters["frames"], "figures": figures}
 
@@ -313,12 +322,13 @@ def _final_weights(crail: CRAIL, transitions) -> dict[str, float]:
     return dict(zip(crail.modules, weights.tolist()))
 
 
-def print_table(evals: dict, weights: dict, modules: list[str]) -> None:
-    print(f"\n{'module':<16}{'eval return':>14}{'mixing weight':>16}")
+def print_table(evals: dict, weights: dict, modules: list[str], updates: dict | None = None) -> None:
+    updates = updates or {}
+    print(f"\n{'module':<16}{'eval return':>14}{'mixing weight':>16}{'updates':>10}")
     for name in modules + ["mixture"]:
         ret = f"{evals[name]:.1f}" if name in evals else "-"
         w = f"{weights[name]:.3f}" if name in weights else ("1.000" if name == "mixture" else "-")
-        print(f"{name:<16}{ret:>14}{w:>16}")
+        print(f"{name:<16}{ret:>14}{w:>16}{updates.get(name, '-'):>10}")
 
 
 def make_figures(run_dir: Path) -> list[str]:

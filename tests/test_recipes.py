@@ -144,3 +144,14 @@ def test_bad_overrides_fail_at_start_up(tmp_path, override, message):
     with pytest.raises(ValueError, match=message):
         train.run(config(run_dir, "experiment=single", override))
     assert not run_dir.exists()
+
+
+def test_warns_when_sequence_modules_never_train(tmp_path, capsys):
+    # 40 frames cannot hold a trajectory of 100 steps: REINFORCE never updates, and the run says so
+    cfg = config(tmp_path / "run", "experiment=crail", "experiment.modules=[sac-rbf,reinforce-rbf]", "agent.seq_len=100")
+    with pytest.warns(UserWarning, match=r"\['reinforce_rbf'\] were never updated.*agent.seq_len=100"):
+        train.run(cfg)
+    table = capsys.readouterr().out
+    assert "updates" in table
+    rows = {line.split()[0]: line.split() for line in table.splitlines() if line.startswith(("sac_rbf", "reinforce_rbf"))}
+    assert rows["reinforce_rbf"][-1] == "0" and int(rows["sac_rbf"][-1]) > 0
