@@ -32,7 +32,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import get_logger
 
 from crail_torchrl.envs import make_env, resolve_task, scale_body_mass
-from crail_torchrl.learner import CRAIL, make_replay_buffers, parse_module, sample_sequences
+from crail_torchrl.learner import SEQUENCE_SAMPLERS, CRAIL, make_replay_buffers, parse_module, sample_sequences
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg
 
 EXPERIMENTS = ("crail", "clis", "clis_original", "single", "mass_change", "cpg")
@@ -58,6 +58,10 @@ def validate(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{key} must be a positive integer, got {value!r}.")
+    if cfg.agent.sequence_sampler not in SEQUENCE_SAMPLERS:
+        raise ValueError(
+            f"Unknown agent.sequence_sampler {cfg.agent.sequence_sampler!r}; valid samplers: {list(SEQUENCE_SAMPLERS)}."
+        )
     if not isinstance(cfg.compile, bool):
         raise ValueError(f"compile must be true or false, got {cfg.compile!r}.")
     if cfg.eval.episodes < 0:
@@ -105,7 +109,9 @@ def build(cfg: DictConfig):
     if primer is not None:
         env.append_transform(primer)
         eval_env.append_transform(primer.clone())
-    transitions, sequences = make_replay_buffers(cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len)
+    transitions, sequences = make_replay_buffers(
+        cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len, sequence_sampler=agent.sequence_sampler
+    )
     return env, eval_env, crail, transitions, sequences
 
 
@@ -299,7 +305,8 @@ def run(cfg: DictConfig) -> dict:
         warnings.warn(
             f"modules {idle} were never updated: they train on sequences of agent.seq_len={cfg.agent.seq_len} steps "
             f"of one trajectory, and no stored trajectory is that long yet (episodes end earlier on this task). "
-            f"Lower agent.seq_len, or see docs/results.md.",
+            f"Use agent.sequence_sampler=window (episodes shorter than T count, the rest masked) or a lower "
+            f"agent.seq_len; see docs/results.md.",
             UserWarning,
             stacklevel=2,
         )

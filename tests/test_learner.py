@@ -6,7 +6,7 @@ import torch
 from torchrl.collectors import Collector
 
 from crail_torchrl.envs import make_env
-from crail_torchrl.learner import CRAIL, NonFiniteLossError, make_replay_buffers, parse_module
+from crail_torchrl.learner import CRAIL, NonFiniteLossError, make_replay_buffers, parse_module, sample_sequences
 from crail_torchrl.modules import FixedPolicy
 
 T = 10  # sequence length, tiny
@@ -232,3 +232,37 @@ def test_compile_per_instance_keeps_one_cache_per_object():
             for k in (2, 3, 4):
                 torch.compile(Scaled(k).f)(x)
     torch._dynamo.reset()
+
+
+def test_window_sampler_serves_episodes_shorter_than_T_and_never_crosses_a_break():
+    from tensordict import TensorDict
+
+    from crail_torchrl.learner import EpisodeWindowSampler
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    T, K = 6, 50
+    _, strict = make_replay_buffers(100, 8, K, T)
+    transitions, windows = make_replay_buffers(100, 8, K, T, sequence_sampler="window")
+    n = 40  # episodes of 4 steps: shorter than T
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[3::4] = True
+    data = TensorDict({"x": torch.arange(n), ("collector", "traj_ids"): torch.arange(n) // 4, ("next", "done"): done}, [n])
+    transitions.extend(data)
+    strict.extend(data)
+    assert sample_sequences(strict) is None  # the slice sampler has nothing to give
+    batch = sample_sequences(windows).reshape(K, T)
+    assert (batch["x"].diff(dim=-1) == 1).all()  # T consecutive steps
+    # every step before the first done belongs to the window's first trajectory
+    ids, d = batch["collector", "traj_ids"], batch["next", "done"].squeeze(-1)
+    first_done = torch.where(d.any(-1), d.float().argmax(-1), T)
+    for k in range(K):
+        assert (ids[k, : first_done[k] + 1] == ids[k, 0]).all()
+    # a full circular storage: the write cursor joins the newest step (no done) to the oldest one
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), sampler=EpisodeWindowSampler(3), batch_size=300)
+    rb.extend(TensorDict({"x": torch.arange(14), ("collector", "traj_ids"): torch.zeros(14, dtype=torch.long) + (torch.arange(14) >= 10),
+                          ("next", "done"): torch.zeros(14, 1, dtype=torch.bool)}, [14]))
+    # storage now: x = 10..13 at slots 0-3 (trajectory 1), 4..9 at slots 4-9 (trajectory 0); cursor at slot 4
+    windows_x = rb.sample().reshape(-1, 3)["x"]
+    assert (windows_x.diff(dim=-1) == 1).all(), "a window crossed the write cursor"
+    with pytest.raises(ValueError, match="Unknown sequence_sampler 'episodes'"):
+        make_replay_buffers(100, 8, 2, T, sequence_sampler="episodes")

@@ -137,6 +137,7 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_p
         ("collector.total_frames=-5", "collector.total_frames must be a positive integer, got -5"),
         ("logger.backend=mlflow", "Unknown logger 'mlflow'"),
         ("compile=maybe", "compile must be true or false, got 'maybe'"),
+        ("agent.sequence_sampler=episodes", "Unknown agent.sequence_sampler 'episodes'; valid samplers"),
     ],
 )
 def test_bad_overrides_fail_at_start_up(tmp_path, override, message):
@@ -155,3 +156,9 @@ def test_warns_when_sequence_modules_never_train(tmp_path, capsys):
     assert "updates" in table
     rows = {line.split()[0]: line.split() for line in table.splitlines() if line.startswith(("sac_rbf", "reinforce_rbf"))}
     assert rows["reinforce_rbf"][-1] == "0" and int(rows["sac_rbf"][-1]) > 0
+    # the window sampler: episodes shorter than T count, and REINFORCE trains from the first T steps
+    cfg = config(tmp_path / "run2", "experiment=crail", "experiment.modules=[sac-rbf,reinforce-rbf]", "agent.seq_len=100",
+                 "agent.sequence_sampler=window", "collector.total_frames=160", "collector.frames_per_batch=40")
+    train.run(cfg)
+    rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines() if line.startswith("reinforce_rbf")}
+    assert int(rows["reinforce_rbf"][-1]) > 0

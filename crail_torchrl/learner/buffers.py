@@ -4,11 +4,22 @@ from __future__ import annotations
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 
-__all__ = ["make_replay_buffers", "sample_sequences"]
+from crail_torchrl.learner.window_sampler import EpisodeWindowSampler
+
+__all__ = ["SEQUENCE_SAMPLERS", "make_replay_buffers", "sample_sequences"]
+
+
+SEQUENCE_SAMPLERS = ("slice", "window")
 
 
 def make_replay_buffers(
-    capacity: int, batch_size: int, num_sequences: int, seq_len: int, *, traj_key=("collector", "traj_ids")
+    capacity: int,
+    batch_size: int,
+    num_sequences: int,
+    seq_len: int,
+    *,
+    traj_key=("collector", "traj_ids"),
+    sequence_sampler: str = "slice",
 ) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
     """Two ``TensorDictReplayBuffer`` s over one ``LazyTensorStorage``.
 
@@ -25,6 +36,11 @@ def make_replay_buffers(
 
     Keyword Args:
         traj_key: the trajectory id written by torchrl's collectors.
+        sequence_sampler (str): ``"slice"``: torchrl's ``SliceSampler``,
+            T steps inside one trajectory (none until some episode lasts T
+            steps). ``"window"``: :class:`EpisodeWindowSampler`, T steps from
+            any start, running past the episode's end (masked by the loss):
+            for tasks whose episodes end early.
 
     Examples:
         >>> import torch
@@ -39,19 +55,22 @@ def make_replay_buffers(
     for name, value in (("capacity", capacity), ("batch_size", batch_size), ("num_sequences", num_sequences), ("seq_len", seq_len)):
         if int(value) < 1:
             raise ValueError(f"{name} must be >= 1, got {value!r}.")
+    if sequence_sampler not in SEQUENCE_SAMPLERS:
+        raise ValueError(f"Unknown sequence_sampler {sequence_sampler!r}; valid samplers: {list(SEQUENCE_SAMPLERS)}.")
     storage = LazyTensorStorage(capacity)
     transitions = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size)
-    sequences = TensorDictReplayBuffer(
-        storage=storage,
-        sampler=SliceSampler(slice_len=seq_len, traj_key=traj_key, strict_length=True),
-        batch_size=num_sequences * seq_len,
-    )
+    if sequence_sampler == "slice":
+        sampler = SliceSampler(slice_len=seq_len, traj_key=traj_key, strict_length=True)
+    else:
+        sampler = EpisodeWindowSampler(seq_len, traj_key=traj_key)
+    sequences = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=num_sequences * seq_len)
     return transitions, sequences
 
 
 def sample_sequences(sequences: TensorDictReplayBuffer):
-    """A batch of sequences, or ``None`` while the storage holds fewer than ``batch_size`` steps
-    or no trajectory of ``slice_len`` steps yet (REINFORCE then waits; SAC and DPG go on).
+    """A batch of sequences, or ``None`` while the storage cannot serve one: fewer than
+    ``batch_size`` steps or no trajectory of ``slice_len`` steps yet for the slice sampler,
+    fewer than T steps for the window sampler (REINFORCE then waits; SAC and DPG go on).
 
     Examples:
         >>> from crail_torchrl.learner import make_replay_buffers, sample_sequences
@@ -59,8 +78,8 @@ def sample_sequences(sequences: TensorDictReplayBuffer):
         >>> sample_sequences(sequences) is None
         True
     """
-    if len(sequences) < sequences.batch_size:
-        return None
+    if len(sequences) < sequences.batch_size and not isinstance(sequences.sampler, EpisodeWindowSampler):
+        return None  # windows are drawn with replacement: T stored steps are enough
     try:
         return sequences.sample()
     except RuntimeError:  # no trajectory holds T steps yet

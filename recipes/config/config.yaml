@@ -21,6 +21,8 @@ agent:
   tau: 0.005                 # target-network smoothing (Alg. 4-5, line 7/5)
   seq_len: 300               # T, the REINFORCE sequence length (section 4.1)
   num_sequences: 4           # K, sequences per REINFORCE update
+  sequence_sampler: slice    # slice: T steps inside one trajectory (torchrl SliceSampler); window: T steps
+                             # from any start, past the episode's end masked (tasks whose episodes end early)
   exploration_scale: 0.3     # pre-tanh std of the DPG exploration density
   lr_sac: 3.0e-4             # Adam step sizes by algorithm
   lr_dpg: 1.0e-3
