@@ -90,6 +90,7 @@ def main():
     parser.add_argument("--at", type=int, nargs="*", default=[], help="frames at which to report the return")
     parser.add_argument("--out", default="runs/sample_efficiency", help="parent folder of the runs")
     parser.add_argument("--report-only", action="store_true", help="run nothing; summarise the runs already there")
+    parser.add_argument("--override", nargs="*", default=[], help="extra recipe overrides, e.g. agent.sequence_sampler=window")
     args = parser.parse_args()
     out = ROOT / args.out
     if args.report_only:
@@ -104,7 +105,7 @@ def main():
                        f"env.backend={args.backend}", f"seed={seed}", f"run_dir={run_dir}",
                        f"collector.total_frames={args.frames}", f"eval.every_frames={args.eval_every}",
                        f"eval.episodes={args.eval_episodes}", f"collector.updates_per_frame={args.updates_per_frame}",
-                       f"checkpoint.every_frames={args.eval_every}", "logger.progress=false"]
+                       f"checkpoint.every_frames={args.eval_every}", "logger.progress=false", *args.override]
                 print(" ".join(cmd[1:]), flush=True)
                 subprocess.run(cmd, check=True, cwd=ROOT)
         figures = out / f"{task}_{args.backend}" / "figures"
