@@ -290,7 +290,7 @@ class CRAIL:
 
     @staticmethod
     def _states(sampler, batch: TensorDictBase) -> TensorDictBase:
-        return batch.select(*sampler.in_keys, strict=False).reshape(-1).clone(False)
+        return batch.select(*sampler.in_keys, strict=False).reshape(-1)  # new containers: the batch is not written to
 
     @staticmethod
     def _set_bc_targets(batch: TensorDictBase, keys, action: torch.Tensor, log_prob: torch.Tensor) -> TensorDictBase:
