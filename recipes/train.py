@@ -33,6 +33,7 @@ from torchrl.record.loggers import get_logger
 
 from crail_torchrl.envs import make_env, resolve_task, scale_body_mass
 from crail_torchrl.learner import SEQUENCE_SAMPLERS, CRAIL, make_replay_buffers, parse_module, sample_sequences
+from crail_torchrl.modules import UniformRandomPolicy
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg
 
 EXPERIMENTS = ("crail", "clis", "clis_original", "single", "mass_change", "cpg")
@@ -66,6 +67,8 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"compile must be true or false, got {cfg.compile!r}.")
     if cfg.eval.episodes < 0:
         raise ValueError(f"eval.episodes must be >= 0, got {cfg.eval.episodes!r}.")
+    if not isinstance(cfg.collector.init_random_frames, int) or cfg.collector.init_random_frames < 0:
+        raise ValueError(f"collector.init_random_frames must be an integer >= 0, got {cfg.collector.init_random_frames!r}.")
     if not cfg.collector.updates_per_frame >= 0:
         raise ValueError(f"collector.updates_per_frame must be >= 0, got {cfg.collector.updates_per_frame!r}.")
 
@@ -96,8 +99,8 @@ def build(cfg: DictConfig):
         fixed=make_fixed_controllers(cfg, env),
         beta=agent.beta, bc_coef=exp.bc_coef, mode=exp.mode, gamma=agent.gamma, tau=agent.tau,
         seq_len=agent.seq_len, exploration_scale=agent.exploration_scale,
-        lr={"sac": agent.lr_sac, "dpg": agent.lr_dpg, "reinforce": agent.lr_reinforce, "fixed": agent.lr_fixed},
-        sac_kwargs={"num_qvalue_nets": agent.num_qvalue_nets},
+        lr={key.replace("_", "-"): value for key, value in agent.lr.items()},
+        sac_kwargs={"num_qvalue_nets": agent.num_qvalue_nets}, mixing_value=agent.mixing_value,
         reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation},
         max_grad_norm=agent.max_grad_norm, compile=cfg.compile,
     )
@@ -124,10 +127,10 @@ def mass_change_frame(cfg: DictConfig) -> int | None:
 
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate(policy, env, episodes: int, max_steps: int) -> float:
-    """Mean return of ``policy`` acting deterministically (paper: 10 episodes per module)."""
+def evaluate(policy, env, episodes: int, max_steps: int, exploration: ExplorationType = ExplorationType.DETERMINISTIC) -> float:
+    """Mean return of ``policy`` over ``episodes`` episodes (paper: 10 per module), greedy by default."""
     returns = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    with set_exploration_type(exploration):
         for _ in range(episodes):
             td = env.rollout(max_steps, policy, break_when_any_done=True)
             returns.append(td["next", "reward"].sum().item())
@@ -135,8 +138,12 @@ def evaluate(policy, env, episodes: int, max_steps: int) -> float:
 
 
 def evaluate_all(crail: CRAIL, env, cfg: DictConfig) -> dict[str, float]:
-    out = {name: evaluate(m.actor, env, cfg.eval.episodes, cfg.eval.max_episode_steps) for name, m in crail.modules.items()}
-    out["mixture"] = evaluate(crail.mixture, env, cfg.eval.episodes, cfg.eval.max_episode_steps)
+    """Every module alone (greedy), the mixture greedy (``mixture``: the top-weighted module's
+    mean action) and the mixture stochastic (``mixture_stochastic``: pi_bar itself)."""
+    n, steps = cfg.eval.episodes, cfg.eval.max_episode_steps
+    out = {name: evaluate(m.actor, env, n, steps) for name, m in crail.modules.items()}
+    out["mixture"] = evaluate(crail.mixture, env, n, steps)
+    out["mixture_stochastic"] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM)
     return out
 
 
@@ -240,14 +247,32 @@ def run(cfg: DictConfig) -> dict:
     remaining = total - counters["frames"]
     latest_eval: dict[str, float] = {}
     bar = tqdm.tqdm(total=total, initial=counters["frames"], disable=not cfg.logger.progress, unit="frame", dynamic_ncols=True)
+    random_left = max(0, min(cfg.collector.init_random_frames - counters["frames"], remaining))
+
+    def batches():
+        """The warm-up's uniform random frames (true density stored), then the mixture's; trajectory
+        ids continue those already stored, across both collectors."""
+        offset = traj_offset
+        for policy, frames in ((UniformRandomPolicy(spec), random_left), (crail.mixture, remaining - random_left)):
+            if frames <= 0:
+                continue
+            collector = Collector(env, policy, frames_per_batch=min(cfg.collector.frames_per_batch, frames),
+                                  total_frames=frames, exploration_type=ExplorationType.RANDOM)
+            top = offset
+            for data in collector:
+                ids = data["collector", "traj_ids"] + offset
+                data.set(("collector", "traj_ids"), ids)
+                top = max(top, int(ids.max()) + 1)
+                yield data
+            collector.shutdown()
+            offset = top
+
+    spec = env.full_action_spec["action"]
     if remaining > 0:
-        collector = Collector(env, crail.mixture, frames_per_batch=cfg.collector.frames_per_batch,
-                              total_frames=remaining, exploration_type=ExplorationType.RANDOM)
         update_budget = counters.get("update_budget", 0.0)
         t_last = time.perf_counter()
-        for data in collector:
+        for data in batches():
             frames = data.numel()
-            data.set(("collector", "traj_ids"), data["collector", "traj_ids"] + traj_offset)
             transitions.extend(data.reshape(-1))
             counters["frames"] += frames
             if change_at is not None and not counters["mass_changed"] and counters["frames"] >= change_at:
@@ -269,8 +294,9 @@ def run(cfg: DictConfig) -> dict:
             step = counters["frames"]
             for k, v in logs.items():
                 logger.log_scalar(k, sum(v) / len(v), step=step)
-            weights = data["mixture_weights"].reshape(-1, len(modules)).mean(0)
-            for name, w in zip(modules, weights.tolist()):
+            weights = data.get("mixture_weights", None)  # none during the random warm-up
+            weights = None if weights is None else weights.reshape(-1, len(modules)).mean(0)
+            for name, w in zip(modules, [] if weights is None else weights.tolist()):
                 logger.log_scalar(f"weights/{name}", w, step=step)
             done = data["next", "done"].reshape(-1)
             for ret in data["next", "episode_reward"].reshape(-1)[done].tolist():
@@ -290,7 +316,6 @@ def run(cfg: DictConfig) -> dict:
                 t_last = time.perf_counter()
             bar.update(frames)
             bar.set_postfix_str(_postfix(fps, latest_eval, modules, weights))
-        collector.shutdown()
     bar.close()
     if cfg.eval.episodes > 0 and (not latest_eval or counters.get("last_eval") != counters["frames"]):
         latest_eval = evaluate_all(crail, eval_env, cfg)
@@ -316,7 +341,7 @@ def run(cfg: DictConfig) -> dict:
 
 def _postfix(fps, latest_eval, modules, weights) -> str:
     ev = f"eval mix {latest_eval['mixture']:.1f} " if latest_eval else ""
-    ws = " ".join(f"{n}:{w:.2f}" for n, w in zip(modules, weights.tolist()))
+    ws = "random warm-up" if weights is None else " ".join(f"{n}:{w:.2f}" for n, w in zip(modules, weights.tolist()))
     return f"{fps:.0f} fps {ev}| {ws}"
 
 
@@ -331,11 +356,12 @@ def _final_weights(crail: CRAIL, transitions) -> dict[str, float]:
 
 def print_table(evals: dict, weights: dict, modules: list[str], updates: dict | None = None) -> None:
     updates = updates or {}
-    print(f"\n{'module':<16}{'eval return':>14}{'mixing weight':>16}{'updates':>10}")
-    for name in modules + ["mixture"]:
+    print(f"\n{'module':<22}{'eval return':>14}{'mixing weight':>16}{'updates':>10}")
+    labels = {"mixture": "mixture (greedy)", "mixture_stochastic": "mixture (stochastic)"}
+    for name in modules + ["mixture", "mixture_stochastic"]:
         ret = f"{evals[name]:.1f}" if name in evals else "-"
-        w = f"{weights[name]:.3f}" if name in weights else ("1.000" if name == "mixture" else "-")
-        print(f"{name:<16}{ret:>14}{w:>16}{updates.get(name, '-'):>10}")
+        w = f"{weights[name]:.3f}" if name in weights else ("1.000" if name in labels else "-")
+        print(f"{labels.get(name, name):<22}{ret:>14}{w:>16}{updates.get(name, '-'):>10}")
 
 
 def make_figures(run_dir: Path) -> list[str]:

@@ -40,29 +40,67 @@ def _loss_terms_and_grads(loss, data, seed=1):
     return terms, grads, out
 
 
-@pytest.mark.parametrize("version", ["v1", "v2"])
-@pytest.mark.parametrize("preset", ["NN", "RBF"])
-def test_sac_bc0_equals_torchrl_sac(version, preset):
-    actor = make_actor(preset, "stochastic", OBS, SPEC)
-    q = make_critic(preset, "Q", OBS, ACT)
-    v = make_critic(preset, "V", OBS) if version == "v1" else None
-    data = transitions()
-    torch.manual_seed(5)
-    ours = SACBCLoss(actor, q, v, bc_coef=0.0)
-    torch.manual_seed(5)
-    ref = SACLoss(actor, q, v)
-    t_ours, g_ours, out = _loss_terms_and_grads(ours, data)
-    t_ref, g_ref, _ = _loss_terms_and_grads(ref, data)
+def _assert_same(t_ours, g_ours, t_ref, g_ref):
+    """Equal to float32 rounding: our losses compute the same math in their own order."""
     assert t_ours.keys() == t_ref.keys()
     for k in t_ref:
-        torch.testing.assert_close(t_ours[k], t_ref[k], rtol=0, atol=0)
+        torch.testing.assert_close(t_ours[k], t_ref[k], rtol=1e-5, atol=1e-6)
     assert len(g_ours) == len(g_ref)
     for a, b in zip(g_ours, g_ref):
         if a is None or b is None:
             assert a is None and b is None
         else:
-            torch.testing.assert_close(a, b, rtol=0, atol=0)
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6 * max(1.0, b.abs().max().item()))
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+@pytest.mark.parametrize("preset", ["NN", "RBF"])
+@pytest.mark.parametrize("num_q", [1, 2])
+def test_sac_bc0_equals_torchrl_sac(version, preset, num_q):
+    actor = make_actor(preset, "stochastic", OBS, SPEC)
+    q = make_critic(preset, "Q", OBS, ACT)
+    v = make_critic(preset, "V", OBS) if version == "v1" else None
+    data = transitions()
+    torch.manual_seed(5)
+    ours = SACBCLoss(actor, q, v, bc_coef=0.0, num_qvalue_nets=num_q)
+    torch.manual_seed(5)
+    ref = SACLoss(actor, q, v, num_qvalue_nets=num_q)
+    t_ours, g_ours, out = _loss_terms_and_grads(ours, data)
+    t_ref, g_ref, _ = _loss_terms_and_grads(ref, data)
+    _assert_same(t_ours, g_ours, t_ref, g_ref)
     assert out["loss_bc"].item() == 0.0
+
+
+def test_sac_bc0_equals_torchrl_sac_v2_state_dependent_std():
+    from crail_torchrl.modules import StateDependentActor
+    from crail_torchrl.networks import make_approximator
+
+    actor = StateDependentActor(make_approximator("NN", "pi", OBS, 2 * ACT), SPEC)
+    q = make_critic("NN", "Q", OBS, ACT)
+    data = transitions()
+    torch.manual_seed(5)
+    ours = SACBCLoss(actor, q, bc_coef=0.0, loss_function="l2")
+    torch.manual_seed(5)
+    ref = SACLoss(actor, q, loss_function="l2")
+    t_ours, g_ours, _ = _loss_terms_and_grads(ours, data)
+    t_ref, g_ref, _ = _loss_terms_and_grads(ref, data)
+    _assert_same(t_ours, g_ours, t_ref, g_ref)
+
+
+def test_losses_never_write_into_their_batch():
+    data = transitions()
+    data["bc_action"] = torch.rand(N, ACT) * 1.8 - 0.9
+    for loss in (
+        SACBCLoss(make_actor("NN", "stochastic", OBS, SPEC), make_critic("NN", "Q", OBS, ACT),
+                  make_critic("NN", "V", OBS), bc_coef=0.5),
+        SACBCLoss(make_actor("NN", "stochastic", OBS, SPEC), make_critic("NN", "Q", OBS, ACT), bc_coef=0.5),
+        DDPGBCLoss(make_actor("NN", "deterministic", OBS, SPEC), make_critic("NN", "Q", OBS, ACT), bc_coef=0.5),
+    ):
+        before = {k: v.clone() for k, v in data.items(True, True)}
+        loss(data)
+        assert set(data.keys(True, True)) == set(before), type(loss).__name__
+        for k, v in before.items():
+            assert torch.equal(data[k], v)
 
 
 def test_ddpg_bc0_equals_torchrl_ddpg():
@@ -72,10 +110,7 @@ def test_ddpg_bc0_equals_torchrl_ddpg():
     ours, ref = DDPGBCLoss(actor, q, bc_coef=0.0), DDPGLoss(actor, q)
     t_ours, g_ours, _ = _loss_terms_and_grads(ours, data)
     t_ref, g_ref, _ = _loss_terms_and_grads(ref, data)
-    for k in t_ref:
-        torch.testing.assert_close(t_ours[k], t_ref[k], rtol=0, atol=0)
-    for a, b in zip(g_ours, g_ref):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    _assert_same(t_ours, g_ours, t_ref, g_ref)
 
 
 def _constant_gaussian_actor(loc, log_std):
@@ -441,8 +476,8 @@ def test_state_value_shortcut_equals_the_loss_path(cls, preset):
 
     from crail_torchrl.objectives.state_value import shares_tensors
 
-    caller = loss.__dict__["_caller_networks"][1] if cls == "ddpg" else loss.__dict__["_caller_value_network"]
-    assert shares_tensors(caller, loss.value_network_params)  # the shortcut is taken
+    if cls != "reinforce":  # the online networks are bound to the loss's tensors and called directly
+        assert shares_tensors(loss.bound("value_network"), loss.value_network_params)
     torch.testing.assert_close(loss.state_value(td), slow(loss))
     # a deep copy no longer shares the RBF buffers' storage: the loss's own path, same values
     twin = copy.deepcopy(loss)

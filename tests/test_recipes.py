@@ -55,7 +55,7 @@ def test_every_configuration_runs_end_to_end(tmp_path, experiment, backend):
     assert meta["backend"] == backend and meta["experiment"] == cfg.experiment.name
     assert result["frames"] == 40
     names = meta["modules"]
-    assert set(result["eval"]) == set(names) | {"mixture"}
+    assert set(result["eval"]) == set(names) | {"mixture", "mixture_stochastic"}
     assert all(torch.isfinite(torch.tensor(v)) for v in result["eval"].values())
     for name in names:
         steps = [s for s, _ in scalar_rows(tmp_path, f"weights/{name}")]
@@ -149,7 +149,8 @@ def test_bad_overrides_fail_at_start_up(tmp_path, override, message):
 
 def test_warns_when_sequence_modules_never_train(tmp_path, capsys):
     # 40 frames cannot hold a trajectory of 100 steps: REINFORCE never updates, and the run says so
-    cfg = config(tmp_path / "run", "experiment=crail", "experiment.modules=[sac-rbf,reinforce-rbf]", "agent.seq_len=100")
+    cfg = config(tmp_path / "run", "experiment=crail", "experiment.modules=[sac-rbf,reinforce-rbf]", "agent.seq_len=100",
+                 "agent.sequence_sampler=slice")
     with pytest.warns(UserWarning, match=r"\['reinforce_rbf'\] were never updated.*agent.seq_len=100"):
         train.run(cfg)
     table = capsys.readouterr().out
@@ -162,3 +163,20 @@ def test_warns_when_sequence_modules_never_train(tmp_path, capsys):
     train.run(cfg)
     rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines() if line.startswith("reinforce_rbf")}
     assert int(rows["reinforce_rbf"][-1]) > 0
+
+
+def test_random_warm_up_frames_store_their_true_density(tmp_path):
+    """init_random_frames: uniform actions with log pi = -d log 2 in the buffer, then the mixture; the
+    trajectory ids of the two collectors never collide."""
+    import math
+
+    cfg = config(tmp_path, "experiment=crail", "collector.init_random_frames=20", "experiment.modules=[sac-rbf,dpg-rbf]")
+    train.run(cfg)
+    env, _, crail, transitions, _ = train.build(cfg)
+    train.load_checkpoint(tmp_path, crail, transitions)
+    data = transitions.storage[: len(transitions)]
+    assert len(data) == 40
+    warm, rest = data[:20], data[20:]
+    torch.testing.assert_close(warm["action_log_prob"], torch.full((20,), -6 * math.log(2.0)))
+    assert not torch.allclose(rest["action_log_prob"], torch.full((20,), -6 * math.log(2.0)))
+    assert set(warm["collector", "traj_ids"].tolist()).isdisjoint(rest["collector", "traj_ids"].tolist())

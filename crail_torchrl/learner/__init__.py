@@ -1,6 +1,6 @@
 """The CRAIL learner: modules, their mixture, and the update of all of them from one buffer."""
 from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, make_replay_buffers, sample_sequences
-from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, parse_module
+from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, parse_module, step_size, step_sizes
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
 from crail_torchrl.learner.window_sampler import EpisodeWindowSampler
 
@@ -16,4 +16,6 @@ __all__ = [
     "make_replay_buffers",
     "parse_module",
     "sample_sequences",
+    "step_size",
+    "step_sizes",
 ]

@@ -16,13 +16,20 @@ from crail_torchrl.networks import PRESETS
 from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
 from crail_torchrl.utils import check_coef
 
-__all__ = ["CRAIL", "DEFAULT_LR", "PAPER_MODULES", "parse_module"]
+__all__ = ["CRAIL", "DEFAULT_LR", "PAPER_MODULES", "parse_module", "step_size", "step_sizes"]
 
 # section 4.1: {SAC, DPG, REINFORCE} x {NN, RBF}
 PAPER_MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "reinforce-rbf")
 _LEARNING = tuple(a for a in ALGORITHMS if a != "fixed")
-# Adam step sizes by algorithm (the paper gives none)
-DEFAULT_LR = {"sac": 3e-4, "dpg": 1e-3, "reinforce": 1e-4, "fixed": 1e-3}
+# Adam step sizes (the paper gives none), by algorithm and, more specific, by
+# algorithm-approximator: a zero-initialised RBF readout moves by about lr per
+# update, so it needs a larger step than a network (docs/approximators.md).
+DEFAULT_LR = {
+    "sac": 3e-4, "sac2": 3e-4, "dpg": 1e-3, "reinforce": 1e-4, "fixed": 1e-3,
+    "sac-rbf": 1e-2, "dpg-rbf": 1e-2, "reinforce-rbf": 1e-2,
+}
+# the modern SAC module: torchrl's SAC recipe (two Q networks, squared TD error)
+SAC2_DEFAULTS = {"num_qvalue_nets": 2, "loss_function": "l2"}
 
 
 def parse_module(description: str) -> tuple[str, str]:
@@ -35,6 +42,39 @@ def parse_module(description: str) -> tuple[str, str]:
     if algorithm not in _LEARNING or preset.upper() not in PRESETS:
         raise ValueError(f"Unknown module {description!r}; valid modules: {valid}.")
     return algorithm, preset.upper()
+
+
+def step_sizes(lr: Mapping[str, float] | None = None) -> dict[str, float]:
+    """:data:`DEFAULT_LR` updated by ``lr``; a key of ``lr`` replaces every default it covers.
+
+    Keys are an algorithm (``"sac"``: every SAC module) or ``"<algorithm>-<approximator>"``
+    (``"sac-rbf"``); the most specific key wins (:func:`step_size`).
+
+    Examples:
+        >>> from crail_torchrl.learner.crail import step_size, step_sizes
+        >>> lrs = step_sizes({"sac": 1e-3})
+        >>> step_size(lrs, "sac", "RBF"), step_size(lrs, "dpg", "RBF")
+        (0.001, 0.01)
+    """
+    lr = dict(lr or {})
+    algorithms = set(ALGORITHMS)
+    specific = {f"{a}-{p.lower()}" for a in algorithms for p in PRESETS}
+    unknown = set(lr) - algorithms - specific
+    if unknown:
+        raise ValueError(
+            f"Unknown keys in lr: {sorted(unknown)}; valid: an algorithm {sorted(algorithms)} "
+            f"or '<algorithm>-<approximator>' with approximator in {[p.lower() for p in PRESETS]}."
+        )
+    for key, value in lr.items():
+        if not (isinstance(value, (int, float)) and value > 0):
+            raise ValueError(f"lr[{key!r}] must be a number > 0, got {value!r}.")
+    merged = {k: v for k, v in DEFAULT_LR.items() if k.split("-")[0] not in lr or k in lr}
+    return {**merged, **lr}
+
+
+def step_size(lrs: Mapping[str, float], algorithm: str, preset: str) -> float:
+    """The step size of module ``algorithm-preset``: its own entry, else its algorithm's."""
+    return lrs.get(f"{algorithm}-{preset.lower()}", lrs[algorithm])
 
 
 class CRAIL:
@@ -79,6 +119,8 @@ class CRAIL:
         lr: Mapping[str, float] | None = None,
         exploration_scale: float = 0.3,
         sac_kwargs: Mapping | None = None,
+        sac2_kwargs: Mapping | None = None,
+        mixing_value: str = "soft",
         reinforce_kwargs: Mapping | None = None,
         fixed_value_preset: str = "NN",
         max_grad_norm: float | None = None,
@@ -88,9 +130,11 @@ class CRAIL:
 
         Args:
             modules (sequence of str): ``"<algorithm>-<approximator>"`` with
-                algorithm in ``sac``, ``dpg``, ``reinforce`` and approximator
-                in ``nn``, ``rbf``, ``base``, ``wide``, ``deep``. Defaults to
-                the paper's six (section 4.1).
+                algorithm in ``sac`` (the paper's: global log-std, one Q, a V
+                network), ``sac2`` (modern SAC: state-dependent std, two Q
+                networks, no V), ``dpg``, ``reinforce`` and approximator in
+                ``nn``, ``rbf``, ``base``, ``wide``, ``deep``, ``nn256``.
+                Defaults to the paper's six (section 4.1).
             obs_dim (int): observation size.
             action_spec (Bounded): the env's action spec in [-1, 1].
 
@@ -104,10 +148,15 @@ class CRAIL:
             gamma (float): discount. tau (float): target smoothing,
                 ``theta_bar <- (1 - tau) theta_bar + tau theta``.
             seq_len (int): T of the sequences (300 in the paper).
-            lr (mapping): Adam step size by algorithm, over ``DEFAULT_LR``.
+            lr (mapping): Adam step sizes by algorithm or by ``"<algorithm>-<approximator>"``,
+                over ``DEFAULT_LR`` (see :func:`step_sizes`).
             exploration_scale (float): pre-tanh std of DPG's exploration density.
-            sac_kwargs (mapping): extra ``SACBCLoss`` arguments
+            sac_kwargs (mapping): extra ``SACBCLoss`` arguments of the ``sac`` modules
                 (default: one Q network and the paper's V network).
+            sac2_kwargs (mapping): extra ``SACBCLoss`` arguments of the ``sac2`` modules
+                (default: ``SAC2_DEFAULTS``, torchrl's SAC recipe).
+            mixing_value (str): the V_i of SAC modules in Eq. 2: ``"soft"`` (with
+                the entropy bonus) or ``"no_entropy"`` (see ``SACBCLoss``).
             reinforce_kwargs (mapping): extra ``ISReinforceLoss`` arguments
                 (``weighting``, ``truncation``, ``baseline``).
             max_grad_norm (float, optional): gradient clipping for every module.
@@ -129,11 +178,9 @@ class CRAIL:
         check_coef("beta", beta)
         if seq_len < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len!r}.")
-        lrs = {**DEFAULT_LR, **(lr or {})}
-        unknown = set(lrs) - set(DEFAULT_LR)
-        if unknown:
-            raise ValueError(f"Unknown algorithms in lr: {sorted(unknown)}; valid: {list(DEFAULT_LR)}.")
-        sac_kwargs = {"num_qvalue_nets": 1, **(sac_kwargs or {})}
+        lrs = step_sizes(lr)
+        sac_kwargs = {"num_qvalue_nets": 1, "mixing_value": mixing_value, **(sac_kwargs or {})}
+        sac2_kwargs = {**SAC2_DEFAULTS, "mixing_value": mixing_value, **(sac2_kwargs or {})}
         reinforce_kwargs = dict(reinforce_kwargs or {})
         act_dim = action_spec.shape[-1]
         learning = []
@@ -151,6 +198,9 @@ class CRAIL:
                     bc_coef=bc_coef,
                     **sac_kwargs,
                 )
+            elif algorithm == "sac2":
+                actor = make_actor(preset, "state_dependent", obs_dim, action_spec)
+                loss = SACBCLoss(actor, make_critic(preset, "Q", obs_dim, act_dim), bc_coef=bc_coef, **sac2_kwargs)
             elif algorithm == "dpg":
                 actor = make_actor(preset, "deterministic", obs_dim, action_spec, exploration_scale=exploration_scale)
                 loss = DDPGBCLoss(actor, make_critic(preset, "Q", obs_dim, act_dim), bc_coef=bc_coef)
@@ -160,13 +210,14 @@ class CRAIL:
                     actor, make_critic(preset, "V", obs_dim), gamma=gamma, bc_coef=bc_coef, **reinforce_kwargs
                 )
             updater = None
-            if algorithm in ("sac", "dpg"):
+            if algorithm in ("sac", "sac2", "dpg"):
                 loss.make_value_estimator(gamma=gamma)
                 updater = SoftUpdate(loss, tau=tau)
             learning.append(
                 LearningModule(
-                    name, algorithm, actor, loss, torch.optim.Adam(loss.parameters(), lr=lrs[algorithm], fused=True), updater, max_grad_norm,
-                    compile,
+                    name, algorithm, actor, loss,
+                    torch.optim.Adam(loss.parameters(), lr=step_size(lrs, algorithm, preset), fused=True),
+                    updater, max_grad_norm, compile,
                 )
             )
         for name, policy in (fixed or {}).items():

@@ -11,7 +11,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 __all__ = ["ALGORITHMS", "LearningModule", "NonFiniteLossError", "compile_per_instance"]
 
 # algorithm -> which view of the replay data it trains on
-ALGORITHMS = {"sac": "transitions", "dpg": "transitions", "reinforce": "sequences", "fixed": "sequences"}
+ALGORITHMS = {"sac": "transitions", "sac2": "transitions", "dpg": "transitions", "reinforce": "sequences", "fixed": "sequences"}
 
 
 def compile_per_instance(method):
@@ -44,7 +44,7 @@ class LearningModule:
 
     Args:
         name (str): unique name, e.g. ``"sac_nn"``.
-        algorithm (str): ``"sac"``, ``"dpg"``, ``"reinforce"`` or ``"fixed"``.
+        algorithm (str): ``"sac"`` (the paper's), ``"sac2"`` (modern SAC), ``"dpg"``, ``"reinforce"`` or ``"fixed"``.
         actor: the module's policy (``dist_params``/``log_density``).
         loss (LossModule): ``SACBCLoss``, ``DDPGBCLoss`` or ``ISReinforceLoss``
             (a fixed controller uses ``ISReinforceLoss`` for its V only).
@@ -75,7 +75,7 @@ class LearningModule:
 
     @property
     def data(self) -> str:
-        """``"transitions"`` (SAC, DPG) or ``"sequences"`` (REINFORCE, fixed controllers)."""
+        """``"transitions"`` (SAC, SAC2, DPG) or ``"sequences"`` (REINFORCE, fixed controllers)."""
         return ALGORITHMS[self.algorithm]
 
     @property
@@ -100,10 +100,7 @@ class LearningModule:
         Raises:
             NonFiniteLossError: if a term is NaN or infinite; nothing is updated then.
         """
-        # A shallow copy: torchrl's losses write into their input (SACLoss
-        # writes the actor's "loc" and "scale", with their graph, and
-        # "td_error"), which must not leak into the next module's batch.
-        out, total = self._losses(batch.clone(False))
+        out, total = self._losses(batch)  # our losses only read their batch
         for term in self.terms(out):
             if not torch.isfinite(out[term]).all():
                 raise NonFiniteLossError(self.name, term, out[term].detach())

@@ -1,5 +1,11 @@
 """Actors, critics and their densities; fixed controllers (the CPG); the mixture behaviour policy."""
-from crail_torchrl.modules.actors import DeterministicActor, GlobalLogStdGaussian, StochasticActor, check_action_spec
+from crail_torchrl.modules.actors import (
+    DeterministicActor,
+    GlobalLogStdGaussian,
+    StateDependentActor,
+    StochasticActor,
+    check_action_spec,
+)
 from crail_torchrl.modules.critics import ActionValueCritic, StateValueCritic
 from crail_torchrl.modules.densities import ACTION_EPS, squashed_normal_log_prob, squashed_normal_sample
 from crail_torchrl.modules.cpg import HopfCPG
@@ -7,6 +13,7 @@ from crail_torchrl.modules.factory import ACTOR_KINDS, make_actor, make_critic
 from crail_torchrl.modules.cpg_params import halfcheetah_cpg
 from crail_torchrl.modules.fixed import FixedPolicy
 from crail_torchrl.modules.mixture import MODES, MixtureActor
+from crail_torchrl.modules.uniform import UniformRandomPolicy
 
 __all__ = [
     "ACTION_EPS",
@@ -18,8 +25,10 @@ __all__ = [
     "HopfCPG",
     "MODES",
     "MixtureActor",
+    "StateDependentActor",
     "StateValueCritic",
     "StochasticActor",
+    "UniformRandomPolicy",
     "check_action_spec",
     "halfcheetah_cpg",
     "make_actor",

@@ -14,11 +14,11 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.utils import ExplorationType, exploration_type
-from torchrl.modules import ProbabilisticActor, TanhNormal
+from torchrl.modules import NormalParamExtractor, ProbabilisticActor, TanhNormal
 
 from crail_torchrl.modules.densities import squashed_normal_log_prob, squashed_normal_sample
 
-__all__ = ["DeterministicActor", "GlobalLogStdGaussian", "StochasticActor", "check_action_spec"]
+__all__ = ["DeterministicActor", "GlobalLogStdGaussian", "StateDependentActor", "StochasticActor", "check_action_spec"]
 
 
 def check_action_spec(action_spec) -> Bounded:
@@ -116,6 +116,53 @@ class StochasticActor(ProbabilisticActor):
         action = tensordict.get("action") if action is None else action
         loc, scale = self.dist_params(tensordict)
         return squashed_normal_log_prob(loc, scale, action)
+
+
+class StateDependentActor(StochasticActor):
+    """A tanh-squashed Gaussian whose std depends on the state: the modern SAC actor.
+
+    The network outputs ``2 * action_dim`` numbers; torchrl's
+    ``NormalParamExtractor`` splits them into ``loc`` and
+    ``scale = biased_softplus(.) >= scale_lb``, as torchrl's SAC recipe does
+    (``biased_softplus_1.0``, ``scale_lb=0.1``). Everything else is
+    :class:`StochasticActor`'s: the same keys, densities and ``dist_params``.
+
+    Args:
+        net (nn.Module): maps the observation to ``2 * action_dim`` outputs.
+        action_spec (Bounded): the env's action spec, bounded in [-1, 1].
+
+    Keyword Args:
+        in_keys (sequence of str): observation keys. Defaults to ``["observation"]``.
+        default_scale (float): the scale at a zero network output. Defaults to 1.
+        scale_lb (float): the smallest scale. Defaults to 0.1.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from crail_torchrl.modules import StateDependentActor
+        >>> from crail_torchrl.networks import make_approximator
+        >>> actor = StateDependentActor(make_approximator("NN", "pi", 17, 12), Bounded(-1.0, 1.0, (6,)))
+        >>> loc, scale = actor.dist_params(TensorDict({"observation": torch.randn(4, 17)}, [4]))
+        >>> loc.shape, bool((scale >= 0.1).all())
+        (torch.Size([4, 6]), True)
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        action_spec: Bounded,
+        *,
+        in_keys: Sequence[str] = ("observation",),
+        default_scale: float = 1.0,
+        scale_lb: float = 0.1,
+    ):
+        check_action_spec(action_spec)
+        head = nn.Sequential(net, NormalParamExtractor(scale_mapping=f"biased_softplus_{default_scale}", scale_lb=scale_lb))
+        module = TensorDictModule(head, in_keys=list(in_keys), out_keys=["loc", "scale"])
+        ProbabilisticActor.__init__(
+            self, module, in_keys=["loc", "scale"], spec=action_spec, distribution_class=TanhNormal, return_log_prob=True
+        )
 
 
 class _SquashedMean(nn.Module):

@@ -3,13 +3,13 @@ from __future__ import annotations
 
 from torchrl.data import Bounded
 
-from crail_torchrl.modules.actors import DeterministicActor, StochasticActor
+from crail_torchrl.modules.actors import DeterministicActor, StateDependentActor, StochasticActor
 from crail_torchrl.modules.critics import ActionValueCritic, StateValueCritic
 from crail_torchrl.networks import ApproximatorSpec, make_approximator
 
 __all__ = ["ACTOR_KINDS", "make_actor", "make_critic"]
 
-ACTOR_KINDS = ("stochastic", "deterministic")
+ACTOR_KINDS = ("stochastic", "state_dependent", "deterministic")
 
 
 def make_actor(
@@ -19,7 +19,9 @@ def make_actor(
 
     Args:
         preset: ``"NN"``, ``"RBF"``, ``"BASE"``, ``"WIDE"``, ``"DEEP"`` or an ``ApproximatorSpec``.
-        kind (str): ``"stochastic"`` (SAC, REINFORCE) or ``"deterministic"`` (DPG).
+        kind (str): ``"stochastic"`` (the paper's SAC and REINFORCE: global log-std),
+            ``"state_dependent"`` (modern SAC: the std is an output of the network)
+            or ``"deterministic"`` (DPG).
         obs_dim (int): observation size.
         action_spec (Bounded): the env's action spec, in [-1, 1].
         **kwargs: passed to the actor (``init_log_std``, ``exploration_scale``, ``in_keys``).
@@ -33,8 +35,9 @@ def make_actor(
     """
     if kind not in ACTOR_KINDS:
         raise ValueError(f"Unknown actor kind {kind!r}; valid kinds: {list(ACTOR_KINDS)}.")
-    net = make_approximator(preset, "pi", obs_dim, action_spec.shape[-1])
-    cls = StochasticActor if kind == "stochastic" else DeterministicActor
+    outputs = action_spec.shape[-1] * (2 if kind == "state_dependent" else 1)  # loc and scale
+    net = make_approximator(preset, "pi", obs_dim, outputs)
+    cls = {"stochastic": StochasticActor, "state_dependent": StateDependentActor, "deterministic": DeterministicActor}[kind]
     return cls(net, action_spec, **kwargs)
 
 

@@ -46,6 +46,8 @@ PRESETS: dict[str, dict[str, ApproximatorSpec]] = {
     "BASE": {"V": _NN_V, "Q": ApproximatorSpec("mlp", (400, 300)), "pi": ApproximatorSpec("mlp", (64, 64))},
     "WIDE": {"V": _NN_V, "Q": ApproximatorSpec("mlp", (400, 300)), "pi": ApproximatorSpec("mlp", (400, 300))},
     "DEEP": {"V": _NN_V, "Q": ApproximatorSpec("mlp", (400, 300)), "pi": ApproximatorSpec("mlp", (100, 50, 25))},
+    # torchrl's SAC recipe (sota-implementations/sac): 256 x 256 everywhere
+    "NN256": {r: ApproximatorSpec("mlp", (256, 256)) for r in ROLES},
 }
 
 

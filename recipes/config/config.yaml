@@ -21,30 +21,40 @@ agent:
   tau: 0.005                 # target-network smoothing (Alg. 4-5, line 7/5)
   seq_len: 300               # T, the REINFORCE sequence length (section 4.1)
   num_sequences: 4           # K, sequences per REINFORCE update
-  sequence_sampler: slice    # slice: T steps inside one trajectory (torchrl SliceSampler); window: T steps
-                             # from any start, past the episode's end masked (tasks whose episodes end early)
+  sequence_sampler: window   # window: T steps from any start, past the episode's end masked (any task);
+                             # slice: T steps inside one trajectory (torchrl SliceSampler; none on tasks
+                             # whose episodes end before T)
   exploration_scale: 0.3     # pre-tanh std of the DPG exploration density
-  lr_sac: 3.0e-4             # Adam step sizes by algorithm
-  lr_dpg: 1.0e-3
-  lr_reinforce: 1.0e-4
-  lr_fixed: 1.0e-3           # the V of fixed controllers
-  num_qvalue_nets: 1         # the paper's SAC has one Q network
+  lr:                        # Adam step sizes by algorithm, and by algorithm_approximator (most specific wins)
+    sac: 3.0e-4
+    sac2: 3.0e-4             # the modern SAC module (torchrl's SAC recipe)
+    dpg: 1.0e-3
+    reinforce: 1.0e-4
+    fixed: 1.0e-3            # the V of fixed controllers
+    sac_rbf: 1.0e-2          # RBF readouts start at 0 and move by ~lr per update (docs/approximators.md)
+    dpg_rbf: 1.0e-2
+    reinforce_rbf: 1.0e-2
+  num_qvalue_nets: 1         # the paper's SAC has one Q network (sac2 modules always have two)
+  mixing_value: no_entropy   # V_i of SAC modules in Eq. 2: no_entropy (soft V less the entropy bonus) | soft
   weighting: multiple        # REINFORCE importance weights: multiple | truncated | self_normalized
   truncation: 10.0           # C of the truncated ratio min(rho, C)
   max_grad_norm: 10.0        # gradient clipping for every module (null: none)
 
 collector:
   total_frames: 6000         # environment steps in all
-  frames_per_batch: 100      # steps collected between update phases
-  updates_per_frame: 0.5     # gradient updates of every module per collected step
+  frames_per_batch: 50       # steps collected between update phases
+  updates_per_frame: 1.0     # gradient updates of every module per collected step (Alg. 1: one per step)
+  init_random_frames: 0      # uniform random actions first (torchrl's init_random_frames), stored with
+                             # their true density 2^-d so the importance weights stay right
 
 buffer:
   capacity: 1000000          # replay size D
   batch_size: 256            # transitions per SAC / DPG update
 
 eval:
-  every_frames: 2000         # evaluate every module alone, and the mixture
-  episodes: 1                # episodes per evaluation (10 in the paper)
+  every_frames: 2000         # evaluate every module alone, and the mixture (greedy and stochastic)
+  episodes: 1                # episodes per evaluation (10 in the paper and the experiment configs'
+                             # documented commands; the short main job uses fewer)
   max_episode_steps: 1000
 
 checkpoint:

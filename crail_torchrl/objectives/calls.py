@@ -1,0 +1,129 @@
+"""How our losses call their networks: on plain tensors, with the loss's parameters.
+
+A torchrl ``LossModule`` keeps each network's parameters in a
+``TensorDictParams`` (``loss.<name>_params``, plus ``target_<name>_params``
+for the targets that ``SoftUpdate`` updates). The losses of this package
+evaluate a network with a given set of parameters through tensordict's public
+``params.to_module(module)`` and call the wrapped ``nn.Module`` on tensors,
+skipping the TensorDict wrapper on the hot path. Ensembles of Q networks
+(stacked parameters, leading dim ``n``) run under ``torch.vmap``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+
+__all__ = ["BoundNetworks", "call", "call_ensemble", "check_loss_function", "distance", "read", "tanh_normal_rsample"]
+
+_LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
+
+
+class BoundNetworks:
+    """Lets a ``LossModule`` call its online networks directly, without swapping parameters.
+
+    ``convert_to_functional`` keeps the network a user passed and builds its
+    ``<name>_params`` from that network's own tensors. :meth:`bound` makes
+    sure the network still holds exactly those tensors (binding them with
+    tensordict's public ``params.to_module(network)`` when it does not), so a
+    plain call of the network is a call with the loss's parameters. The
+    binding is redone after the loss moves device or dtype (``_apply`` drops
+    torchrl's ``_cache*`` entries) and after a copy or unpickling.
+    List the networks in ``online_networks`` (non-expanded ones only).
+    """
+
+    online_networks: tuple[str, ...] = ()
+
+    def bound(self, name: str):
+        if not self.__dict__.get("_cache_bound", False):
+            for network in self.online_networks:
+                getattr(self, network + "_params").to_module(getattr(self, network))
+            self.__dict__["_cache_bound"] = True
+        return getattr(self, name)
+
+    def __setstate__(self, state):
+        state.pop("_cache_bound", None)
+        super().__setstate__(state)
+
+
+def read(tensordict: TensorDictBase, key: NestedKey, owner: str) -> torch.Tensor:
+    """``tensordict[key]``, or a ``KeyError`` that names the key, the loss and the keys present."""
+    value = tensordict.get(key, None)
+    if value is None:
+        present = sorted(str(k) for k in tensordict.keys(True, True))
+        raise KeyError(
+            f"{owner} needs {key!r} in its batch, which holds {present}. "
+            f"Rename the key in your data or point the loss at it with set_keys(...)."
+        )
+    return value
+
+
+def _forward(module, inputs: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
+    if isinstance(module, TensorDictModule) and len(module.out_keys) == 1:
+        return module.module(*(inputs[k] for k in module.in_keys))
+    td = TensorDict({k: inputs[k] for k in module.in_keys}, batch_size=next(iter(inputs.values())).shape[:-1])
+    return module(td).get(module.out_keys[0])
+
+
+def call(module, params: TensorDictBase | None, inputs: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
+    """The single output of ``module`` at ``inputs`` (its in_keys -> tensors), with ``params``
+    (``None``: the module's own)."""
+    if params is None:
+        return _forward(module, inputs)
+    with params.to_module(module):
+        return _forward(module, inputs)
+
+
+def call_ensemble(module, params: TensorDictBase, inputs: Mapping[NestedKey, torch.Tensor], batched_inputs: bool = False):
+    """``[n, *batch, out]``: ``module`` under each of the ``n`` stacked parameter sets of ``params``.
+
+    ``batched_inputs``: the inputs carry the leading ``n`` too (net ``j`` sees slice ``j``).
+    """
+    n = params.batch_size[0]
+    if n == 1:
+        one = {k: v[0] for k, v in inputs.items()} if batched_inputs else inputs
+        return call(module, params[0], one).unsqueeze(0)
+    keys = list(inputs)
+
+    def one(p, *values):
+        return call(module, p, dict(zip(keys, values)))
+
+    dims = (0,) + ((0,) if batched_inputs else (None,)) * len(keys)
+    return torch.vmap(one, in_dims=dims)(params, *(inputs[k] for k in keys))
+
+
+def tanh_normal_rsample(loc: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``u = tanh(loc + scale * eps)`` and ``log pi(u)`` from the pre-tanh draw, summed over the last dim.
+
+    ``log pi(u) = log N(z; loc, scale) - sum log(1 - tanh(z)^2)``, with
+    ``log(1 - tanh(z)^2) = 2 (log 2 - z - softplus(-2 z))``: finite for any z, no atanh.
+    The noise is drawn as ``torch.randn`` of ``loc``'s shape (the same draws as torch's ``Normal.rsample``).
+    """
+    eps = torch.randn_like(loc)
+    z = loc + scale * eps
+    log_normal = -0.5 * eps.pow(2) - scale.log() - _LOG_SQRT_2PI
+    log_det = 2.0 * (math.log(2.0) - z - F.softplus(-2.0 * z))
+    return torch.tanh(z), (log_normal - log_det).sum(-1)
+
+
+def distance(pred: torch.Tensor, target: torch.Tensor, loss_function: str) -> torch.Tensor:
+    """Elementwise regression loss, as torchrl's ``distance_loss`` (``"l2"`` has no factor 1/2)."""
+    if loss_function == "l2":
+        return (pred - target).pow(2)
+    if loss_function == "smooth_l1":
+        return F.smooth_l1_loss(pred, target, reduction="none")
+    if loss_function == "l1":
+        return (pred - target).abs()
+    raise ValueError(f"Unknown loss_function {loss_function!r}; valid: {list(LOSS_FUNCTIONS)}.")
+
+
+def check_loss_function(loss_function: str) -> str:
+    if loss_function not in LOSS_FUNCTIONS:
+        raise ValueError(f"Unknown loss_function {loss_function!r}; valid: {list(LOSS_FUNCTIONS)}.")
+    return loss_function
