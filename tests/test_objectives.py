@@ -482,3 +482,30 @@ def test_state_value_shortcut_equals_the_loss_path(cls, preset):
     # a deep copy no longer shares the RBF buffers' storage: the loss's own path, same values
     twin = copy.deepcopy(loss)
     torch.testing.assert_close(twin.state_value(td), slow(twin))
+
+
+@pytest.mark.parametrize("cls", ["sac", "ddpg"])
+def test_online_networks_stay_bound_after_copy_and_dtype_change(cls):
+    """The losses call their online networks directly; after a deepcopy or .double() they must
+    still compute with the loss's own parameters (a copy's own, the new dtype)."""
+    import copy
+
+    from crail_torchrl.objectives.state_value import shares_tensors
+
+    loss = _make(cls, bc_coef=0.0)
+    data = transitions()
+    torch.manual_seed(0)
+    ref = loss(data)
+    twin = copy.deepcopy(loss)
+    with torch.no_grad():  # the copy is independent of the original
+        for p in loss.parameters():
+            p.add_(1.0)
+    torch.manual_seed(0)
+    out = twin(data)
+    for k in ("loss_actor", "loss_value" if cls == "ddpg" else "loss_qvalue"):
+        torch.testing.assert_close(out[k], ref[k])
+    assert shares_tensors(twin.bound("actor_network"), twin.actor_network_params)
+    twin = twin.double()
+    assert shares_tensors(twin.bound("actor_network"), twin.actor_network_params)
+    out = twin(data.apply(lambda t: t.double() if t.is_floating_point() else t))
+    assert out["loss_actor"].dtype == torch.float64

@@ -33,22 +33,27 @@ class BoundNetworks:
     sure the network still holds exactly those tensors (binding them with
     tensordict's public ``params.to_module(network)`` when it does not), so a
     plain call of the network is a call with the loss's parameters. The
-    binding is redone after the loss moves device or dtype (``_apply`` drops
-    torchrl's ``_cache*`` entries) and after a copy or unpickling.
+    binding is redone after the loss moves device or dtype (``.to``, ``.cuda``,
+    ``.double``: ``nn.Module._apply``) and after a copy or unpickling.
     List the networks in ``online_networks`` (non-expanded ones only).
     """
 
     online_networks: tuple[str, ...] = ()
 
     def bound(self, name: str):
-        if not self.__dict__.get("_cache_bound", False):
+        """The network ``name``, holding exactly the tensors of ``<name>_params``."""
+        if not self.__dict__.get("_networks_bound", False):
             for network in self.online_networks:
                 getattr(self, network + "_params").to_module(getattr(self, network))
-            self.__dict__["_cache_bound"] = True
+            self.__dict__["_networks_bound"] = True
         return getattr(self, name)
 
+    def _apply(self, *args, **kwargs):
+        self.__dict__.pop("_networks_bound", None)
+        return super()._apply(*args, **kwargs)
+
     def __setstate__(self, state):
-        state.pop("_cache_bound", None)
+        state.pop("_networks_bound", None)
         super().__setstate__(state)
 
 
