@@ -36,7 +36,7 @@ from crail_torchrl.learner import SEQUENCE_SAMPLERS, CRAIL, make_replay_buffers,
 from crail_torchrl.modules import UniformRandomPolicy
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg
 
-EXPERIMENTS = ("crail", "clis", "clis_original", "single", "mass_change", "cpg")
+EXPERIMENTS = ("crail", "clis", "clis_original", "single", "mass_change", "cpg", "sac2_rbf")
 FIXED_CONTROLLERS = ("cpg",)
 LOGGERS = ("csv", "tensorboard", "wandb")
 CHECKPOINT = "checkpoint"
@@ -67,6 +67,8 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"compile must be true or false, got {cfg.compile!r}.")
     if cfg.eval.episodes < 0:
         raise ValueError(f"eval.episodes must be >= 0, got {cfg.eval.episodes!r}.")
+    if not isinstance(cfg.agent.rbf_fit_frames, int) or cfg.agent.rbf_fit_frames < 0:
+        raise ValueError(f"agent.rbf_fit_frames must be an integer >= 0, got {cfg.agent.rbf_fit_frames!r}.")
     if not isinstance(cfg.collector.init_random_frames, int) or cfg.collector.init_random_frames < 0:
         raise ValueError(f"collector.init_random_frames must be an integer >= 0, got {cfg.collector.init_random_frames!r}.")
     if not cfg.collector.updates_per_frame >= 0:
@@ -104,7 +106,7 @@ def build(cfg: DictConfig):
         reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation},
         max_grad_norm=agent.max_grad_norm, compile=cfg.compile,
     )
-    if exp.weighting == "truncated":  # CLIS's ratio pi_i / pi_selected
+    if exp.weighting.endswith("truncated"):  # CLIS's ratio pi_i / pi_selected
         for m in crail.modules.values():
             if m.data == "sequences":
                 m.loss.set_keys(behaviour_log_prob="selected_log_prob")
@@ -142,7 +144,8 @@ def evaluate_all(crail: CRAIL, env, cfg: DictConfig) -> dict[str, float]:
     mean action) and the mixture stochastic (``mixture_stochastic``: pi_bar itself)."""
     n, steps = cfg.eval.episodes, cfg.eval.max_episode_steps
     out = {name: evaluate(m.actor, env, n, steps) for name, m in crail.modules.items()}
-    out["mixture"] = evaluate(crail.mixture, env, n, steps)
+    # one module: the greedy mixture is that module, evaluated above
+    out["mixture"] = next(iter(out.values())) if len(out) == 1 else evaluate(crail.mixture, env, n, steps)
     out["mixture_stochastic"] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM)
     return out
 
@@ -268,6 +271,8 @@ def run(cfg: DictConfig) -> dict:
             offset = top
 
     spec = env.full_action_spec["action"]
+    fit_rbf = crail.has_rbf and cfg.agent.rbf_fit_frames > 0
+    learning_starts = max(cfg.collector.init_random_frames, cfg.agent.rbf_fit_frames if fit_rbf else 0)
     if remaining > 0:
         update_budget = counters.get("update_budget", 0.0)
         t_last = time.perf_counter()
@@ -278,8 +283,14 @@ def run(cfg: DictConfig) -> dict:
             if change_at is not None and not counters["mass_changed"] and counters["frames"] >= change_at:
                 apply_mass_change()
                 logger.log_scalar("train/mass_scale", cfg.mass_change.scale, step=counters["frames"])
-            # gradient updates: updates_per_frame per collected step, every module each time (Alg. 1 l.8-10)
-            update_budget += frames * cfg.collector.updates_per_frame
+            # updates start after the random warm-up (as torchrl's recipes) and, with RBF modules, once
+            # their bases are placed over the range observed so far
+            if counters["frames"] >= learning_starts:
+                if fit_rbf and not counters.get("rbf_fitted"):
+                    crail.fit_rbf_inputs(transitions.storage[: len(transitions)])
+                    counters["rbf_fitted"] = True
+                # gradient updates: updates_per_frame per collected step, every module each time (Alg. 1 l.8-10)
+                update_budget += frames * cfg.collector.updates_per_frame
             logs: dict[str, list[float]] = {}
             while update_budget >= 1:
                 update_budget -= 1
@@ -308,7 +319,9 @@ def run(cfg: DictConfig) -> dict:
                 latest_eval = evaluate_all(crail, eval_env, cfg)
                 for name, ret in latest_eval.items():
                     logger.log_scalar(f"eval/{name}/return", ret, step=step)
-                counters["next_eval"], counters["last_eval"] = step + cfg.eval.every_frames, step
+                # evaluations at multiples of eval.every_frames (and at the first batch)
+                counters["next_eval"] = (step // cfg.eval.every_frames + 1) * cfg.eval.every_frames
+                counters["last_eval"] = step
                 t_last = time.perf_counter()  # evaluation time is not training time
             if step >= counters["next_checkpoint"]:
                 counters["next_checkpoint"] = step + cfg.checkpoint.every_frames

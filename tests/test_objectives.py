@@ -293,7 +293,8 @@ def test_reinforce_gradient_matches_eq3_by_hand(baseline):
     u = [[0.3, -0.6], [0.7, 0.1]]
     log_mu = [[-0.2, -0.9], [0.4, -0.1]]
     r = [[1.0, 2.0], [-0.5, 0.5]]
-    loss = ISReinforceLoss(_linear_1d_actor(w, b, log_std), _const_value(0.0), gamma=gamma, baseline=baseline)
+    loss = ISReinforceLoss(_linear_1d_actor(w, b, log_std), _const_value(0.0), gamma=gamma, baseline=baseline,
+                           weighting="multiple")
     out = loss(_sequences(x, u, log_mu, r))
     params = loss.actor_network_params.flatten_keys()
     names = ["module.0.module.net.weight", "module.0.module.net.bias", "module.0.module.log_std"]
@@ -333,7 +334,7 @@ def test_eq7_value_targets_by_hand(weighting):
 
 
 def test_reinforce_masks_steps_after_done():
-    loss = ISReinforceLoss(_linear_1d_actor(0.5, 0.0, 0.0), _const_value(0.0), gamma=0.9)
+    loss = ISReinforceLoss(_linear_1d_actor(0.5, 0.0, 0.0), _const_value(0.0), gamma=0.9, weighting="multiple")
     x, u, lm = [[0.1, 0.2, 0.3]], [[0.1, 0.2, 0.3]], [[0.0, 0.0, 0.0]]
     a = loss(_sequences(x, u, lm, [[1.0, 2.0, 3.0]], done=[[False, True, False]]))
     b = loss(_sequences(x, u, lm, [[1.0, 2.0, -50.0]], done=[[False, True, False]]))
@@ -367,7 +368,7 @@ def test_ratio_finite_for_extreme_log_densities(weighting, extreme):
 
 
 def test_reinforce_set_keys_flow_through():
-    loss = ISReinforceLoss(_linear_1d_actor(0.5, 0.0, 0.0), _const_value(0.0))
+    loss = ISReinforceLoss(_linear_1d_actor(0.5, 0.0, 0.0), _const_value(0.0), weighting="multiple")
     data = _sequences([[0.1, 0.2]], [[0.1, 0.2]], [[0.0, 0.0]], [[1.0, 2.0]])
     ref = loss(data.clone())
     renamed = data.clone()
@@ -418,7 +419,7 @@ def test_bc_gradient_shared_with_the_loss_equals_a_separate_policy_pass(cls, pre
     elif cls == "ddpg":
         loss = DDPGBCLoss(actor, make_critic(preset, "Q", OBS, ACT), bc_coef=0.7)
     else:
-        loss = ISReinforceLoss(actor, make_critic(preset, "V", OBS), bc_coef=0.7)
+        loss = ISReinforceLoss(actor, make_critic(preset, "V", OBS), bc_coef=0.7, weighting="multiple")
     data = transitions() if cls != "reinforce" else _seq_batch()
     data["bc_action"] = torch.rand(*data.shape, ACT, generator=torch.Generator().manual_seed(3)) * 1.8 - 0.9
     params = [p for p in loss.parameters() if p.requires_grad]
@@ -476,8 +477,8 @@ def test_state_value_shortcut_equals_the_loss_path(cls, preset):
 
     from crail_torchrl.objectives.state_value import shares_tensors
 
-    if cls != "reinforce":  # the online networks are bound to the loss's tensors and called directly
-        assert shares_tensors(loss.bound("value_network"), loss.value_network_params)
+    # the online networks are bound to the loss's tensors and called directly
+    assert shares_tensors(loss.bound("value_network"), loss.value_network_params)
     torch.testing.assert_close(loss.state_value(td), slow(loss))
     # a deep copy no longer shares the RBF buffers' storage: the loss's own path, same values
     twin = copy.deepcopy(loss)
@@ -509,3 +510,64 @@ def test_online_networks_stay_bound_after_copy_and_dtype_change(cls):
     assert shares_tensors(twin.bound("actor_network"), twin.actor_network_params)
     out = twin(data.apply(lambda t: t.double() if t.is_floating_point() else t))
     assert out["loss_actor"].dtype == torch.float64
+
+
+def _bc_reference(actor, data, bc_coef):
+    """bc_coef * KL(pi_bar || pi) by hand: precomputed targets and their behaviour log-probs.
+
+    The targets carry a leading sample dim of 1, as the losses' do, so that rounding is the same."""
+    from crail_torchrl.modules import squashed_normal_log_prob
+
+    loc, scale = actor.dist_params(data)
+    log_pi = squashed_normal_log_prob(loc, scale, data["bc_action"].unsqueeze(0))
+    return bc_coef * (data["bc_action_log_prob"].unsqueeze(0).mean() - log_pi.mean())
+
+
+@pytest.mark.parametrize("cls", ["sac", "ddpg"])
+def test_200_updates_track_torchrl_plus_a_hand_bc_term(cls):
+    """Training, not one step: 200 Adam updates on fixed batches of ours (with BC) and of torchrl's
+    loss plus the BC term written by hand end at the same parameters, to float32 rounding."""
+    torch.manual_seed(0)
+    kind = "deterministic" if cls == "ddpg" else "stochastic"
+    actor, q, v = make_actor("NN", kind, OBS, SPEC), make_critic("NN", "Q", OBS, ACT), make_critic("NN", "V", OBS)
+    batches = [transitions(seed=s) for s in range(4)]
+    for b in batches:
+        b["bc_action"] = torch.rand(N, ACT, generator=torch.Generator().manual_seed(7)) * 1.8 - 0.9
+        b["bc_action_log_prob"] = torch.randn(N, generator=torch.Generator().manual_seed(8))
+    import copy
+
+    from torchrl.objectives import SoftUpdate
+
+    def make(ours: bool):
+        a, qq, vv = copy.deepcopy(actor), copy.deepcopy(q), copy.deepcopy(v)
+        torch.manual_seed(5)
+        if cls == "sac":
+            loss = SACBCLoss(a, qq, vv, num_qvalue_nets=1, bc_coef=0.3) if ours else SACLoss(a, qq, vv, num_qvalue_nets=1)
+        else:
+            loss = DDPGBCLoss(a, qq, bc_coef=0.3) if ours else DDPGLoss(a, qq)
+        loss.make_value_estimator(gamma=0.99)
+        # at lr 1e-3 the DPG + BC dynamics are chaotic: rounding differences of 1e-7 reach 8 % in 200 updates
+        return loss, a, torch.optim.Adam(loss.parameters(), lr=1e-4), SoftUpdate(loss, tau=0.05)
+
+    runs = {ours: make(ours) for ours in (True, False)}
+    for step in range(200):
+        data = batches[step % 4]
+        for ours, (loss, a, opt, updater) in runs.items():
+            torch.manual_seed(step)
+            out = loss(data.clone())
+            total = sum(v for k, v in out.items() if k.startswith("loss_") and k != "loss_bc")
+            if ours:
+                total = total + out["loss_bc"]
+            else:
+                with loss.actor_network_params.to_module(a):
+                    total = total + _bc_reference(a, data, 0.3)
+            opt.zero_grad()
+            total.backward()
+            opt.step()
+            updater.step()
+    ours, ref = (dict(runs[k][0].named_parameters()) for k in (True, False))
+    assert ours.keys() == ref.keys()
+    # relative to each tensor's norm. SAC: we take log pi from the pre-tanh draw, torchrl from atanh of the
+    # squashed action; 1e-7 apart at the first update, 1.8e-4 after 200 (measured). DDPG: 5e-8.
+    rel = {k: ((ours[k] - ref[k]).norm() / ref[k].norm().clamp_min(1e-12)).item() for k in ref}
+    assert max(rel.values()) < 1e-3, sorted(rel.items(), key=lambda kv: -kv[1])[:3]

@@ -16,6 +16,7 @@ TINY = [
     "collector.total_frames=40",
     "collector.frames_per_batch=20",
     "collector.updates_per_frame=0.1",
+    "agent.rbf_fit_frames=20",
     "buffer.batch_size=16",
     "agent.seq_len=10",
     "agent.num_sequences=2",
@@ -38,7 +39,7 @@ def scalar_rows(run_dir, name):
     return [tuple(float(x) for x in line.split(",")) for line in path.read_text().splitlines()]
 
 
-EXPERIMENTS = ["crail", "clis", "clis_original", "single", "mass_change", "cpg"]
+EXPERIMENTS = ["crail", "clis", "clis_original", "single", "mass_change", "cpg", "sac2_rbf"]
 
 
 @pytest.mark.parametrize("backend", ["gymnasium", "dm_control"])
@@ -180,3 +181,17 @@ def test_random_warm_up_frames_store_their_true_density(tmp_path):
     torch.testing.assert_close(warm["action_log_prob"], torch.full((20,), -6 * math.log(2.0)))
     assert not torch.allclose(rest["action_log_prob"], torch.full((20,), -6 * math.log(2.0)))
     assert set(warm["collector", "traj_ids"].tolist()).isdisjoint(rest["collector", "traj_ids"].tolist())
+
+
+def test_rbf_inputs_are_fitted_once_and_restored_on_resume(tmp_path):
+    from crail_torchrl.networks import NormalizedRBF
+
+    cfg = config(tmp_path, "experiment=crail", "experiment.modules=[sac-rbf,dpg-nn]", "agent.rbf_fit_frames=20")
+    train.run(cfg)
+    _, _, fresh, transitions, _ = train.build(cfg)
+    rbfs = [m for m in fresh.modules["sac_rbf"].actor.modules() if isinstance(m, NormalizedRBF)]
+    assert rbfs and all(torch.equal(m.input_scale, torch.ones_like(m.input_scale)) for m in rbfs)  # not fitted yet
+    counters = train.load_checkpoint(tmp_path, fresh, transitions)
+    assert counters["rbf_fitted"]
+    # the checkpoint restores the statistics fitted on the first 20 frames, not unit scales
+    assert all(not torch.equal(m.input_scale, torch.ones_like(m.input_scale)) for m in rbfs)

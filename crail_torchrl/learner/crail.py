@@ -12,7 +12,7 @@ from torchrl.objectives import SoftUpdate
 
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, compile_per_instance
 from crail_torchrl.modules import MixtureActor, StochasticActor, make_actor, make_critic
-from crail_torchrl.networks import PRESETS
+from crail_torchrl.networks import PRESETS, RBF_LR, NormalizedRBF, fit_rbf_inputs
 from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
 from crail_torchrl.utils import check_coef
 
@@ -26,7 +26,7 @@ _LEARNING = tuple(a for a in ALGORITHMS if a != "fixed")
 # update, so it needs a larger step than a network (docs/approximators.md).
 DEFAULT_LR = {
     "sac": 3e-4, "sac2": 3e-4, "dpg": 1e-3, "reinforce": 1e-4, "fixed": 1e-3,
-    "sac-rbf": 1e-2, "dpg-rbf": 1e-2, "reinforce-rbf": 1e-2,
+    **{f"{algorithm}-rbf": lr for algorithm, lr in RBF_LR.items()},
 }
 # the modern SAC module: torchrl's SAC recipe (two Q networks, squared TD error)
 SAC2_DEFAULTS = {"num_qvalue_nets": 2, "loss_function": "l2"}
@@ -269,6 +269,28 @@ class CRAIL:
     def needs(self, data: str) -> bool:
         """Whether any module trains on ``"transitions"`` or ``"sequences"``."""
         return any(m.data == data for m in self.modules.values())
+
+    @property
+    def has_rbf(self) -> bool:
+        """Whether any module holds a normalized-RBF network (whose inputs :meth:`fit_rbf_inputs` fits)."""
+        networks = [net for m in self.modules.values()
+                    for net in (m.actor, getattr(m.loss, "value_network", None), getattr(m.loss, "qvalue_network", None))]
+        return any(isinstance(sub, NormalizedRBF) for net in networks if net is not None for sub in net.modules())
+
+    @torch.no_grad()
+    def fit_rbf_inputs(self, batch: TensorDictBase, **kwargs) -> list[str]:
+        """Fits the input standardisation of every RBF network of every module from replay data.
+
+        Call it once, after a warm-up and before the first update: the RBF
+        bases are placed over the observed range of ``"observation"`` (and
+        Q's inputs over ``"action"``), see :func:`~crail_torchrl.networks.fit_rbf_inputs`.
+        The statistics are buffers, saved by :meth:`state_dict`.
+
+        Returns:
+            the fitted networks, as ``"<module>/<network>"``.
+        """
+        obs, action = batch.get("observation"), batch.get("action")
+        return [f"{n}/{net}" for n, m in self.modules.items() for net in fit_rbf_inputs(m.loss, obs, action, **kwargs)]
 
     def update_module(self, name: str, batch: TensorDictBase) -> TensorDictBase:
         """Trains module ``name`` alone, one step on ``batch``."""

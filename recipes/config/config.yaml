@@ -31,12 +31,17 @@ agent:
     dpg: 1.0e-3
     reinforce: 1.0e-4
     fixed: 1.0e-3            # the V of fixed controllers
-    sac_rbf: 1.0e-2          # RBF readouts start at 0 and move by ~lr per update (docs/approximators.md)
-    dpg_rbf: 1.0e-2
-    reinforce_rbf: 1.0e-2
+    sac_rbf: 3.0e-3          # RBF readouts start at 0 and move by ~lr per update (docs/approximators.md)
+    dpg_rbf: 3.0e-3
+    reinforce_rbf: 1.0e-3
+  rbf_fit_frames: 1000       # with RBF modules: updates start after this many frames (or the random warm-up),
+                             # once the RBF inputs are fitted to the range observed so far
+                             # (docs/approximators.md); 0: never fit
   num_qvalue_nets: 1         # the paper's SAC has one Q network (sac2 modules always have two)
   mixing_value: no_entropy   # V_i of SAC modules in Eq. 2: no_entropy (soft V less the entropy bonus) | soft
-  weighting: multiple        # REINFORCE importance weights: multiple | truncated | self_normalized
+  weighting: per_decision_self_normalized  # REINFORCE importance weights (docs/losses.md): per-decision
+                             # (each reward by the ratio up to its step) or per sequence (Eq. 4, the paper's),
+                             # x multiple | truncated | self_normalized
   truncation: 10.0           # C of the truncated ratio min(rho, C)
   max_grad_norm: 10.0        # gradient clipping for every module (null: none)
 
@@ -44,8 +49,8 @@ collector:
   total_frames: 6000         # environment steps in all
   frames_per_batch: 50       # steps collected between update phases
   updates_per_frame: 1.0     # gradient updates of every module per collected step (Alg. 1: one per step)
-  init_random_frames: 0      # uniform random actions first (torchrl's init_random_frames), stored with
-                             # their true density 2^-d so the importance weights stay right
+  init_random_frames: 0      # uniform random actions first, and no updates until then (torchrl's
+                             # init_random_frames); stored with their true density 2^-d
 
 buffer:
   capacity: 1000000          # replay size D

@@ -1,0 +1,172 @@
+"""Our modern SAC module alone against torchrl's stock SAC recipe, with one evaluator for both.
+
+Both sides: HalfCheetah-v5, (256, 256) networks, 10k uniform random frames
+(no updates before), then one update per frame in batches of 1,000 frames,
+and every 10k frames the mean return of ``--episodes`` deterministic
+episodes on the same evaluation env (``crail_torchrl.envs.make_env``, seed
+``seed + 1000``) through the same function (``recipes/train.py: evaluate``).
+
+    python bench/sac_parity.py ours --seed 0                     # recipes/train.py, resumable
+    python bench/sac_parity.py stock --seed 0 --rl-repo PATH     # torchrl's sota-implementations/sac
+    python bench/sac_parity.py report                            # AUC ratio, mean and spread over seeds
+
+``stock`` needs a checkout of pytorch/rl (``--rl-repo``): it imports that
+recipe's own ``utils.py`` factories (environment, agent, loss, optimisers,
+collector, buffer) and runs the loop of its ``sac.py``, with these overrides
+of its ``config.yaml``: ``env.name=HalfCheetah-v5``, ``env.seed=<seed>``,
+``collector.init_random_frames=10000``, ``collector.total_frames=100000``,
+``collector.env_per_collector=1``, ``collector.device=cpu``,
+``network.device=cpu``, and its evaluation replaced by ours. It does not
+resume: an interrupted stock run starts again. Each side writes
+``docs/parity/<side>_s<seed>.csv`` (frames, return) when it finishes.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib.util
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "docs" / "parity"
+TASK = "HalfCheetah-v5"
+
+
+def load_recipe():
+    spec = importlib.util.spec_from_file_location("crail_train", ROOT / "recipes" / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    return train
+
+
+def write(side: str, seed: int, rows: list[tuple[int, float]]) -> Path:
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"{side}_s{seed}.csv"
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frames", "return"])
+        w.writerows(rows)
+    return path
+
+
+def run_ours(args) -> list[tuple[int, float]]:
+    from hydra import compose, initialize_config_dir
+
+    train = load_recipe()
+    overrides = [
+        "experiment=single", "experiment.module=sac2-nn256", f"seed={args.seed}", f"env.task={TASK}",
+        f"collector.total_frames={args.frames}", "collector.frames_per_batch=1000", "collector.updates_per_frame=1",
+        "collector.init_random_frames=10000", "eval.every_frames=10000", f"eval.episodes={args.episodes}",
+        "checkpoint.every_frames=10000", f"run_dir={ROOT / 'runs' / 'parity' / f'ours_s{args.seed}'}", "logger.progress=false",
+    ]
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    train.run(cfg)
+    path = Path(cfg.run_dir) / "logs" / "scalars" / "eval" / "sac2_nn256" / "return.csv"
+    rows = [line.split(",") for line in path.read_text().splitlines()]
+    return [(int(float(s)), float(r)) for s, r in rows if int(float(s)) > 0]
+
+
+def run_stock(args) -> list[tuple[int, float]]:
+    from omegaconf import OmegaConf
+    from torchrl.envs.utils import ExplorationType
+
+    recipe = Path(args.rl_repo) / "sota-implementations" / "sac"
+    if not (recipe / "utils.py").exists():
+        sys.exit(f"no torchrl SAC recipe under {recipe}: pass --rl-repo, a checkout of pytorch/rl")
+    sys.path.insert(0, str(recipe))
+    import utils as stock  # torchrl's sota-implementations/sac/utils.py
+
+    cfg = OmegaConf.load(recipe / "config.yaml")
+    for key, value in {
+        "env.name": TASK, "env.seed": args.seed, "collector.init_random_frames": 10000,
+        "collector.total_frames": args.frames, "collector.env_per_collector": 1, "collector.device": "cpu",
+        "network.device": "cpu", "logger.backend": None, "logger.video": False,
+    }.items():
+        OmegaConf.update(cfg, key, value)
+    torch.manual_seed(args.seed)
+    train_env, eval_env_stock = stock.make_environment(cfg)
+    model, exploration_policy = stock.make_sac_agent(cfg, train_env, eval_env_stock, torch.device("cpu"))
+    loss_module, target_net_updater = stock.make_loss_module(cfg, model)
+    collector = stock.make_collector(cfg, train_env, exploration_policy, compile_mode=None)
+    replay_buffer = stock.make_replay_buffer(batch_size=cfg.optim.batch_size, prb=0, buffer_size=cfg.replay_buffer.size,
+                                             scratch_dir=None, device=torch.device("cpu"))
+    optimizers = stock.make_sac_optimizer(cfg, loss_module)
+
+    train = load_recipe()
+    from crail_torchrl.envs import make_env
+
+    eval_env = make_env(TASK, seed=args.seed + 1000, max_episode_steps=1000)
+    rows, frames = [], 0
+    num_updates = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
+    t0 = time.perf_counter()
+    for batch in collector:  # the loop of torchrl's sac.py
+        collector.update_policy_weights_()
+        replay_buffer.extend(batch.reshape(-1))
+        frames += batch.numel()
+        if frames >= cfg.collector.init_random_frames:
+            for _ in range(num_updates):
+                loss_td = loss_module(replay_buffer.sample())
+                (loss_td["loss_actor"] + loss_td["loss_qvalue"] + loss_td["loss_alpha"]).sum().backward()
+                for opt in optimizers:
+                    opt.step()
+                    opt.zero_grad(set_to_none=True)
+                target_net_updater.step()
+        if frames % 10000 < cfg.collector.frames_per_batch:
+            ret = train.evaluate(model[0], eval_env, args.episodes, 1000, ExplorationType.DETERMINISTIC)
+            rows.append((frames, ret))
+            print(f"stock s{args.seed} {frames} frames: {ret:.1f} ({frames / (time.perf_counter() - t0):.0f} fps)", flush=True)
+    collector.shutdown()
+    return rows
+
+
+def auc(rows) -> float:
+    """The mean of the evaluations (area under the curve over equally spaced evaluations)."""
+    return statistics.mean(r for _, r in rows)
+
+
+def report() -> None:
+    runs = {}
+    for path in sorted(OUT.glob("*_s*.csv")):
+        side, seed = path.stem.rsplit("_s", 1)
+        rows = [(int(a), float(b)) for a, b in list(csv.reader(path.open()))[1:]]
+        runs.setdefault(side, {})[int(seed)] = rows
+    for side, seeds in runs.items():
+        aucs = {s: auc(r) for s, r in seeds.items()}
+        print(f"{side}: AUC by seed {', '.join(f's{s} {a:.0f}' for s, a in sorted(aucs.items()))}; "
+              f"mean {statistics.mean(aucs.values()):.0f}")
+        for s, r in sorted(seeds.items()):
+            print(f"  s{s}: " + ", ".join(f"{v:.0f}" for _, v in r))
+    if {"ours", "stock"} <= set(runs):
+        common = sorted(set(runs["ours"]) & set(runs["stock"]))
+        ratios = [auc(runs["ours"][s]) / auc(runs["stock"][s]) for s in common]
+        if ratios:
+            mean = statistics.mean(auc(runs["ours"][s]) for s in common) / statistics.mean(auc(runs["stock"][s]) for s in common)
+            print(f"AUC ratio ours / stock over seeds {common}: {mean:.2f} (per seed {', '.join(f'{r:.2f}' for r in ratios)})")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("side", choices=["ours", "stock", "report"])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frames", type=int, default=100_000, help="environment frames per run")
+    parser.add_argument("--episodes", type=int, default=5, help="deterministic episodes per evaluation")
+    parser.add_argument("--rl-repo", default=None, help="a checkout of pytorch/rl, for the stock side")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    if args.side == "report":
+        return report()
+    torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    rows = run_ours(args) if args.side == "ours" else run_stock(args)
+    print(f"wrote {write(args.side, args.seed, rows)}")
+
+
+if __name__ == "__main__":
+    main()
