@@ -6,7 +6,9 @@ in one process, so machine noise hits both; we print medians and the ratio.
 
     python bench/bench_losses.py --batch 256 --reps 50
 
-Target (issue 3): SACBCLoss at bc_coef=0 costs <= 1.05x torchrl's SACLoss.
+Targets: SACBCLoss at bc_coef=0 at least 1.8x faster than torchrl's SACLoss
+with the same number of Q networks (1 and 2), eagerly, and at least 50 % of the
+float32 matmul peak measured in the same run.
 It also prints the achieved GFLOP/s of the NN x SAC update (FLOPs counted by
 ``torch.utils.flop_counter``) against the float32 matmul peak measured in the
 same run at the paper's layer sizes.
@@ -49,7 +51,7 @@ def batch(n: int) -> TensorDict:
 
 
 def make_update(loss):
-    opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-4, fused=True)  # the same fused Adam for every side
 
     def update(data):
         out = loss(data)
@@ -133,16 +135,17 @@ def main():
         q, v = make_critic(preset, "Q", OBS, ACT), make_critic(preset, "V", OBS)
         behaviour = make_actor(preset, "stochastic", OBS, SPEC)
         for version, vnet in (("v1", v), ("v2", None)):
-            nets = lambda: (copy.deepcopy(actor), copy.deepcopy(q), copy.deepcopy(vnet))  # noqa: E731
-            fns = {
-                "torchrl": make_update(SACLoss(*nets())),
-                "ours_bc0": make_update(SACBCLoss(*nets(), bc_coef=0.0)),
-                "ours_bc1": make_update(SACBCLoss(*nets(), bc_coef=1.0, behaviour_policy=behaviour)),
-            }
-            t = time_pair(fns, data, args.reps)
-            rows.append((f"SAC {version} {preset}", t["torchrl"], t["ours_bc0"], t["ours_bc1"]))
-            if preset == "NN":
-                flops[version] = (update_flops(fns["ours_bc0"], data), t["ours_bc0"])
+            for nq in (1, 2):  # the paper's one Q network, torchrl's default two
+                nets = lambda: (copy.deepcopy(actor), copy.deepcopy(q), copy.deepcopy(vnet))  # noqa: E731
+                fns = {
+                    "torchrl": make_update(SACLoss(*nets(), num_qvalue_nets=nq)),
+                    "ours_bc0": make_update(SACBCLoss(*nets(), num_qvalue_nets=nq, bc_coef=0.0)),
+                    "ours_bc1": make_update(SACBCLoss(*nets(), num_qvalue_nets=nq, bc_coef=1.0, behaviour_policy=behaviour)),
+                }
+                t = time_pair(fns, data, args.reps)
+                rows.append((f"SAC {version} {preset} Q{nq}", t["torchrl"], t["ours_bc0"], t["ours_bc1"]))
+                if preset == "NN":  # FLOPs counted on torchrl's computation
+                    flops[f"{version} Q{nq}"] = (update_flops(fns["torchrl"], data), t["torchrl"], t["ours_bc0"])
         dactor = make_actor(preset, "deterministic", OBS, SPEC)
         nets = lambda: (copy.deepcopy(dactor), copy.deepcopy(q))  # noqa: E731
         fns = {
@@ -162,15 +165,16 @@ def main():
         rows.append((f"ISReinforce {preset}", float("nan"), t["ours_bc0"], t["ours_bc1"]))
 
     print(f"batch {args.batch}, {args.reps} interleaved reps, {args.threads} thread(s), torch {torch.__version__}")
-    print(f"{'loss':<18}{'torchrl ms':>11}{'ours bc=0':>11}{'ratio':>8}{'ours bc=1':>11}{'ratio':>8}")
+    print(f"{'loss':<20}{'torchrl ms':>11}{'ours bc=0':>11}{'ratio':>8}{'ours bc=1':>11}{'ratio':>8}")
     for name, ref, bc0, bc1 in rows:
-        print(f"{name:<18}{ref:>11.2f}{bc0:>11.2f}{bc0 / ref:>8.3f}{bc1:>11.2f}{bc1 / ref:>8.3f}")
+        print(f"{name:<20}{ref:>11.2f}{bc0:>11.2f}{bc0 / ref:>8.3f}{bc1:>11.2f}{bc1 / ref:>8.3f}")
     peak = matmul_peak_gflops()
     print("\nfloat32 matmul peak: " + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in peak.items()))
-    for version, (n, ms) in flops.items():
-        achieved = n / (ms / 1e3) / 1e9
-        print(f"NN x SAC {version} update (bc=0): {n / 1e9:.2f} GFLOP, {ms:.2f} ms -> {achieved:.0f} GFLOP/s "
-              f"= {achieved / peak['256x400x300']:.0%} of the matmul peak at 256x400x300")
+    for version, (n, ms_ref, ms) in flops.items():
+        for who, t in (("torchrl", ms_ref), ("ours bc=0", ms)):
+            achieved = n / (t / 1e3) / 1e9
+            print(f"NN x SAC {version} update, {who}: {n / 1e9:.2f} GFLOP (torchrl's), {t:.2f} ms -> {achieved:.0f} GFLOP/s "
+                  f"= {achieved / peak['256x400x300']:.0%} of the matmul peak at 256x400x300")
 
 
 if __name__ == "__main__":
