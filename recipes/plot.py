@@ -61,7 +61,8 @@ matplotlib.use("Agg")  # headless: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-MIXTURE = "mixture"  # the eval folder of the mixture policy
+MIXTURE = "mixture"  # the eval folder of the mixture policy (greedy)
+MIXTURE_STOCHASTIC = "mixture_stochastic"  # the eval folder of the mixture acting stochastically (pi_bar)
 SUMMARY_COLUMNS = [
     "label",            # configuration (run.json "label")
     "task_id",          # run.json "task_id"
@@ -170,7 +171,7 @@ class Run:
         extra = [p.name for p in sorted(eval_dir.glob("*")) if (p / "return.csv").is_file()]
         extra += [p.stem for p in sorted(weight_dir.glob("*.csv"))]
         for name in extra:
-            if name != MIXTURE and name not in names:
+            if name not in (MIXTURE, MIXTURE_STOCHASTIC) and name not in names:
                 names.append(name)
         return names
 
@@ -531,12 +532,13 @@ def plot_modules(runs: list[Run], out_dir: Path, palette: Palette | None = None,
     label, task_id = runs[0].label, runs[0].task_id
     fig, ax = plt.subplots(figsize=(7, 4.5))
     drawn, seeds = False, 0
-    for name in group_modules(runs) + [MIXTURE]:
+    for name in group_modules(runs) + [MIXTURE, MIXTURE_STOCHASTIC]:
         pooled = _pool(runs, name, band=band, smooth=smooth, max_frames=max_frames)
         if pooled is None:
             continue
-        is_mix = name == MIXTURE
-        draw(ax, pooled, f"mixture ({label})" if is_mix else name, palette(name), linewidth=2.2 if is_mix else 1.3)
+        is_mix = name in (MIXTURE, MIXTURE_STOCHASTIC)
+        title = {MIXTURE: f"mixture, greedy ({label})", MIXTURE_STOCHASTIC: f"mixture, stochastic ({label})"}.get(name, name)
+        draw(ax, pooled, title, palette(name), linewidth=2.2 if is_mix else 1.3)
         drawn, seeds = True, max(seeds, pooled.seeds)
     if not drawn:
         plt.close(fig)
