@@ -195,3 +195,10 @@ def test_rbf_inputs_are_fitted_once_and_restored_on_resume(tmp_path):
     assert counters["rbf_fitted"]
     # the checkpoint restores the statistics fitted on the first 20 frames, not unit scales
     assert all(not torch.equal(m.input_scale, torch.ones_like(m.input_scale)) for m in rbfs)
+
+
+def test_recipe_step_sizes_are_the_library_defaults(tmp_path):
+    from crail_torchrl.learner import DEFAULT_LR
+
+    cfg = config(tmp_path)
+    assert {k.replace("_", "-"): v for k, v in cfg.agent.lr.items()} == DEFAULT_LR

@@ -54,7 +54,7 @@ def step_sizes(lr: Mapping[str, float] | None = None) -> dict[str, float]:
         >>> from crail_torchrl.learner.crail import step_size, step_sizes
         >>> lrs = step_sizes({"sac": 1e-3})
         >>> step_size(lrs, "sac", "RBF"), step_size(lrs, "dpg", "RBF")
-        (0.001, 0.01)
+        (0.001, 0.001)
     """
     lr = dict(lr or {})
     algorithms = set(ALGORITHMS)

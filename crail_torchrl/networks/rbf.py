@@ -20,11 +20,13 @@ INPUT_FIT_METHODS = ("quantile", "std")
 # this beat mean/std and the 5-95 % range on every measure (docs/approximators.md).
 DEFAULT_INPUT_QUANTILE = 0.01
 
-# Adam step sizes for RBF modules, by algorithm. The readout starts at zero and the
-# bases sum to 1, so an output moves by at most about lr per update: the NN step sizes
-# (3e-4 for SAC) leave an RBF policy at zero for thousands of updates. Measured with
-# bench/rbf_sweep.py, see docs/approximators.md.
-RBF_LR = {"sac": 3e-3, "dpg": 3e-3, "reinforce": 1e-3}
+# Adam step sizes for RBF modules, by algorithm (one per module: actor and critics).
+# The readout starts at zero and the bases sum to 1, so an output moves by at most
+# about lr per update: SAC's network step size, 3e-4, leaves an RBF policy at zero for
+# thousands of updates. DPG's 1e-3 already moves its actor (larger steps saturate it);
+# REINFORCE's noisy gradient moves it slowly at any step. sac2 follows sac (not measured
+# separately). Measured with bench/rbf_sweep.py, see docs/approximators.md.
+RBF_LR = {"sac": 1e-2, "sac2": 1e-2, "dpg": 1e-3, "reinforce": 1e-3}
 
 
 def input_statistics(

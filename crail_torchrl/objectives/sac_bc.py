@@ -129,6 +129,7 @@ class SACBCLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
 
     actor_network: TensorDictModule
     actor_network_params: TensorDict
+    target_actor_network_params: TensorDict | None
     value_network: TensorDictModule | None
     value_network_params: TensorDict | None
     target_value_network_params: TensorDict | None

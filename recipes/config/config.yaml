@@ -31,9 +31,10 @@ agent:
     dpg: 1.0e-3
     reinforce: 1.0e-4
     fixed: 1.0e-3            # the V of fixed controllers
-    sac_rbf: 3.0e-3          # RBF readouts start at 0 and move by ~lr per update (docs/approximators.md)
-    dpg_rbf: 3.0e-3
-    reinforce_rbf: 1.0e-3
+    sac_rbf: 1.0e-2          # RBF readouts start at 0 and move by ~lr per update (docs/approximators.md)
+    sac2_rbf: 1.0e-2
+    dpg_rbf: 1.0e-3
+    reinforce_rbf: 1.0e-3    # (these equal the library's DEFAULT_LR; a test keeps them so)
   rbf_fit_frames: 1000       # with RBF modules: updates start after this many frames (or the random warm-up),
                              # once the RBF inputs are fitted to the range observed so far
                              # (docs/approximators.md); 0: never fit
