@@ -39,7 +39,8 @@ agent:
                              # once the RBF inputs are fitted to the range observed so far
                              # (docs/approximators.md); 0: never fit
   num_qvalue_nets: 1         # the paper's SAC has one Q network (sac2 modules always have two)
-  mixing_value: no_entropy   # V_i of SAC modules in Eq. 2: no_entropy (soft V less the entropy bonus) | soft
+  mixing_value: soft         # V_i of SAC modules in Eq. 2: soft (the paper's) | no_entropy (soft V less
+                             # alpha * H / (1 - gamma); over-corrects early in training: docs/losses.md)
   weighting: per_decision_self_normalized  # REINFORCE importance weights (docs/losses.md): per-decision
                              # (each reward by the ratio up to its step) or per sequence (Eq. 4, the paper's),
                              # x multiple | truncated | self_normalized
