@@ -571,3 +571,11 @@ def test_200_updates_track_torchrl_plus_a_hand_bc_term(cls):
     # squashed action; 1e-7 apart at the first update, 1.8e-4 after 200 (measured). DDPG: 5e-8.
     rel = {k: ((ours[k] - ref[k]).norm() / ref[k].norm().clamp_min(1e-12)).item() for k in ref}
     assert max(rel.values()) < 1e-3, sorted(rel.items(), key=lambda kv: -kv[1])[:3]
+
+
+@pytest.mark.parametrize("cls", ["sac", "ddpg", "reinforce"])
+def test_a_missing_key_names_the_key_and_the_loss(cls):
+    loss = _make(cls)
+    data = transitions() if cls != "reinforce" else _seq_batch()
+    with pytest.raises(KeyError, match=r"needs \('next', 'reward'\) in its batch.*set_keys"):
+        loss(data.exclude(("next", "reward")))
