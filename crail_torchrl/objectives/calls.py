@@ -19,7 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
-__all__ = ["BoundNetworks", "call", "call_ensemble", "check_loss_function", "distance", "read", "tanh_normal_rsample"]
+__all__ = ["BoundNetworks", "MissingKeyError", "call", "call_ensemble", "check_loss_function", "distance", "read", "tanh_normal_rsample"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
@@ -57,12 +57,19 @@ class BoundNetworks:
         super().__setstate__(state)
 
 
+class MissingKeyError(KeyError):
+    """A ``KeyError`` whose message prints as written (``KeyError`` prints its repr)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
 def read(tensordict: TensorDictBase, key: NestedKey, owner: str) -> torch.Tensor:
     """``tensordict[key]``, or a ``KeyError`` that names the key, the loss and the keys present."""
     value = tensordict.get(key, None)
     if value is None:
         present = sorted(str(k) for k in tensordict.keys(True, True))
-        raise KeyError(
+        raise MissingKeyError(
             f"{owner} needs {key!r} in its batch, which holds {present}. "
             f"Rename the key in your data or point the loss at it with set_keys(...)."
         )
