@@ -579,3 +579,15 @@ def test_a_missing_key_names_the_key_and_the_loss(cls):
     data = transitions() if cls != "reinforce" else _seq_batch()
     with pytest.raises(KeyError, match=r"needs \('next', 'reward'\) in its batch.*set_keys"):
         loss(data.exclude(("next", "reward")))
+
+
+@pytest.mark.parametrize("cls", ["sac", "ddpg"])
+def test_one_step_value_estimator_only(cls):
+    from torchrl.objectives import ValueEstimators
+
+    loss = _make(cls)
+    assert loss.make_value_estimator(ValueEstimators.TD0, gamma=0.9) is loss and loss.gamma == 0.9
+    with pytest.raises(NotImplementedError, match=r"valid: \[ValueEstimators.TD0\]"):
+        loss.make_value_estimator(ValueEstimators.TDLambda)
+    with pytest.raises(ValueError, match="gamma must be in"):
+        loss.make_value_estimator(gamma=1.5)

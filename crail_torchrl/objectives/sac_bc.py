@@ -9,9 +9,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives import LossModule, ValueEstimators
+from torchrl.objectives import LossModule
 
 from crail_torchrl.objectives.bc import BehaviourCloningMixin
+from crail_torchrl.objectives.one_step import OneStepTarget
 from crail_torchrl.objectives.calls import BoundNetworks, call, call_ensemble, check_loss_function, distance, read, tanh_normal_rsample
 from crail_torchrl.objectives.state_value import LossStateValue
 
@@ -21,7 +22,7 @@ __all__ = ["MIXING_VALUES", "SACBCLoss"]
 MIXING_VALUES = ("soft", "no_entropy")
 
 
-class SACBCLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
+class SACBCLoss(BoundNetworks, OneStepTarget, BehaviourCloningMixin, LossModule):
     r"""Soft actor-critic plus the paper's behaviour-cloning term; every term computed here.
 
     - ``loss_qvalue`` (Eq. 13): ``Q_j(x,u)`` against ``r + gamma (1 - terminated) V(x'; psi_bar)``
@@ -125,7 +126,6 @@ class SACBCLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    default_value_estimator = ValueEstimators.TD0
 
     actor_network: TensorDictModule
     actor_network_params: TensorDict
@@ -199,31 +199,6 @@ class SACBCLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
         self._init_bc(bc_coef, behaviour_policy, bc_num_samples)
 
     # ------------------------------------------------------------ torchrl API
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
-        """SAC on random transitions bootstraps one step: only ``ValueEstimators.TD0`` applies.
-
-        Keyword Args:
-            gamma (float): the discount.
-        """
-        value_type = value_type or self.default_value_estimator
-        if value_type != ValueEstimators.TD0:
-            raise NotImplementedError(
-                f"SACBCLoss computes its one-step TD target itself; value_type={value_type} is not supported "
-                f"(valid: [ValueEstimators.TD0]). It trains on independent transitions, where multi-step "
-                f"estimators do not apply."
-            )
-        unknown = set(hyperparams) - {"gamma"}
-        if unknown:
-            raise TypeError(f"make_value_estimator got unknown arguments {sorted(unknown)}; valid: ['gamma'].")
-        if "gamma" in hyperparams:
-            if not 0 <= hyperparams["gamma"] <= 1:
-                raise ValueError(f"gamma must be in [0, 1], got {hyperparams['gamma']!r}.")
-            self.gamma = float(hyperparams["gamma"])
-        return self
-
     @property
     def in_keys(self):
         keys = self.tensor_keys
