@@ -10,7 +10,8 @@ the same run, for the ratio.
     python bench/bench_scaling.py --frames 300 --updates-per-frame 1
     python bench/bench_scaling.py --frames 300 --compile   # also torch.compile ours and the reference
 
-Target (issue 6): the six-module loop costs <= 3x the single-module torchrl SAC loop per env step.
+Targets: the six-module loop (T = 300, 1 update per step) costs at most 2.3x the single-module torchrl
+SAC loop per env step eagerly, and at most 2.0x compiled.
 """
 from __future__ import annotations
 
