@@ -70,7 +70,7 @@ def run_ours(args) -> list[tuple[int, float]]:
     train.run(cfg)
     path = Path(cfg.run_dir) / "logs" / "scalars" / "eval" / "sac2_nn256" / "return.csv"
     rows = [line.split(",") for line in path.read_text().splitlines()]
-    return [(int(float(s)), float(r)) for s, r in rows if int(float(s)) > 0]
+    return [(int(float(s)), float(r)) for s, r in rows if int(float(s)) > 0 and int(float(s)) % 10000 == 0]
 
 
 def run_stock(args) -> list[tuple[int, float]]:
