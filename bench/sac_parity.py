@@ -144,11 +144,18 @@ def report() -> None:
         for s, r in sorted(seeds.items()):
             print(f"  s{s}: " + ", ".join(f"{v:.0f}" for _, v in r))
     if {"ours", "stock"} <= set(runs):
-        common = sorted(set(runs["ours"]) & set(runs["stock"]))
-        ratios = [auc(runs["ours"][s]) / auc(runs["stock"][s]) for s in common]
-        if ratios:
-            mean = statistics.mean(auc(runs["ours"][s]) for s in common) / statistics.mean(auc(runs["stock"][s]) for s in common)
-            print(f"AUC ratio ours / stock over seeds {common}: {mean:.2f} (per seed {', '.join(f'{r:.2f}' for r in ratios)})")
+        seeds = sorted(set(runs["ours"]) & set(runs["stock"]))
+
+        def on_common_frames(s):  # the AUC of both sides over the evaluations both made
+            frames = {f for f, _ in runs["ours"][s]} & {f for f, _ in runs["stock"][s]}
+            return [auc([(f, v) for f, v in runs[side][s] if f in frames]) for side in ("ours", "stock")]
+
+        pairs = {s: on_common_frames(s) for s in seeds}
+        if pairs:
+            ratios = [o / k for o, k in pairs.values()]
+            mean = statistics.mean(o for o, _ in pairs.values()) / statistics.mean(k for _, k in pairs.values())
+            spread = f", std {statistics.stdev(ratios):.2f}" if len(ratios) > 1 else ""
+            print(f"AUC ratio ours / stock over seeds {seeds}: {mean:.2f} (per seed {', '.join(f'{r:.2f}' for r in ratios)}{spread})")
 
 
 def main() -> None:
