@@ -287,16 +287,25 @@ class SACBCLoss(BoundNetworks, OneStepTarget, BehaviourCloningMixin, LossModule)
             loss_qvalue = distance(pred, target.expand_as(pred), self.loss_function).sum(0).mean()
         out = {"loss_qvalue": loss_qvalue}
 
+        # one policy pass at x serves Eq. 14, Eq. 15 and the BC term (each draws its own noise)
+        dist_params = self._policy(self.actor_network_params, x)
+
         # Eq. 14: V against the soft value of a fresh action, with the target Q networks
         if self.version == 1:
             pred_v = call(self.bound("value_network"), None, {k: x[k] for k in self.value_network.in_keys})
-            with torch.no_grad():
-                v_u, v_log_prob, _ = self._sample(self.actor_network_params, x)  # no_grad: the detached actor
+            with torch.no_grad():  # the detached actor
+                if dist_params is None:
+                    v_u, v_log_prob, _ = self._sample(self.actor_network_params, x)
+                else:
+                    v_u, v_log_prob = tanh_normal_rsample(*(t.detach() for t in dist_params))
                 target_v = self._q(target_q_params, q_obs, v_u).min(0)[0] - alpha * v_log_prob
             out["loss_value"] = distance(pred_v.squeeze(-1), target_v, self.loss_function).mean()
 
         # Eq. 15: the policy term, against the current Q networks held fixed
-        a, log_prob, dist_params = self._sample(self.actor_network_params, x)
+        if dist_params is None:
+            a, log_prob, _ = self._sample(self.actor_network_params, x)
+        else:
+            a, log_prob = tanh_normal_rsample(*dist_params)
         min_q = self._q(self.qvalue_network_params.detach(), q_obs, a).min(0)[0]
         out["loss_actor"] = (alpha * log_prob - min_q).mean()
         log_prob = log_prob.detach()
