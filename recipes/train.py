@@ -104,7 +104,9 @@ def build(cfg: DictConfig):
         lr={key.replace("_", "-"): value for key, value in agent.lr.items()},
         sac_kwargs={"num_qvalue_nets": agent.num_qvalue_nets}, mixing_value=agent.mixing_value,
         reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation},
-        max_grad_norm=agent.max_grad_norm, compile=cfg.compile,
+        max_grad_norm=({key.replace("_", "-"): value for key, value in agent.max_grad_norm.items()}
+                       if isinstance(agent.max_grad_norm, DictConfig) else agent.max_grad_norm),
+        compile=cfg.compile,
     )
     if exp.weighting.endswith("truncated"):  # CLIS's ratio pi_i / pi_selected
         for m in crail.modules.values():

@@ -266,3 +266,30 @@ def test_window_sampler_serves_episodes_shorter_than_T_and_never_crosses_a_break
     assert (windows_x.diff(dim=-1) == 1).all(), "a window crossed the write cursor"
     with pytest.raises(ValueError, match="Unknown sequence_sampler 'episodes'"):
         make_replay_buffers(100, 8, 2, T, sequence_sampler="episodes")
+
+
+def test_gradient_clipping_by_algorithm_clips_only_the_named_modules():
+    crail, transitions, _ = _setup(["sac-nn", "dpg-nn", "dpg-rbf"], max_grad_norm={"dpg": 1e-3, "dpg-rbf": None})
+    assert [m.max_grad_norm for m in crail.modules.values()] == [None, 1e-3, None]
+    batch = transitions.sample()
+    dpg = crail.modules["dpg_nn"]
+    # the norm before clipping, by hand: the same loss's gradient on a copy of the module
+    ref = copy.deepcopy(dpg.loss)
+    b = crail.add_bc_targets(batch, "transitions")
+    terms = ref(b)
+    sum(terms[k] for k in dpg.terms(terms)).backward()
+    by_hand = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in ref.parameters() if p.grad is not None]))
+    out = crail.update_module("dpg_nn", b)
+    torch.testing.assert_close(out["grad_norm"], by_hand)
+    assert out["grad_clipped"] == 1.0
+    # the clipped gradient has the bound's norm
+    clipped = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in dpg.loss.parameters() if p.grad is not None]))
+    torch.testing.assert_close(clipped, torch.tensor(1e-3), rtol=1e-4, atol=0)
+    assert "grad_norm" not in crail.update_module("sac_nn", b).keys()
+
+
+def test_bad_gradient_clipping_names_the_key_and_the_choices():
+    with pytest.raises(ValueError, match=r"Unknown keys in max_grad_norm: \['dqn'\].*'sac'"):
+        _setup(["sac-nn"], max_grad_norm={"dqn": 1.0})
+    with pytest.raises(ValueError, match=r"max_grad_norm\['sac'\] must be a number > 0 or None.*-1"):
+        _setup(["sac-nn"], max_grad_norm={"sac": -1})

@@ -1,6 +1,6 @@
 """The CRAIL learner: modules, their mixture, and the update of all of them from one buffer."""
 from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, make_replay_buffers, sample_sequences
-from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, parse_module, step_size, step_sizes
+from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, grad_clips, parse_module, step_size, step_sizes
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
 from crail_torchrl.learner.window_sampler import EpisodeWindowSampler
 
@@ -13,6 +13,7 @@ __all__ = [
     "NonFiniteLossError",
     "PAPER_MODULES",
     "SEQUENCE_SAMPLERS",
+    "grad_clips",
     "make_replay_buffers",
     "parse_module",
     "sample_sequences",

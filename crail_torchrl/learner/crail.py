@@ -16,7 +16,7 @@ from crail_torchrl.networks import PRESETS, RBF_LR, NormalizedRBF, fit_rbf_input
 from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
 from crail_torchrl.utils import check_coef
 
-__all__ = ["CRAIL", "DEFAULT_LR", "PAPER_MODULES", "parse_module", "step_size", "step_sizes"]
+__all__ = ["CRAIL", "DEFAULT_LR", "PAPER_MODULES", "grad_clips", "parse_module", "step_size", "step_sizes"]
 
 # section 4.1: {SAC, DPG, REINFORCE} x {NN, RBF}
 PAPER_MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "reinforce-rbf")
@@ -77,6 +77,27 @@ def step_size(lrs: Mapping[str, float], algorithm: str, preset: str) -> float:
     return lrs.get(f"{algorithm}-{preset.lower()}", lrs[algorithm])
 
 
+def grad_clips(max_grad_norm: float | Mapping[str, float | None] | None) -> dict[str, float | None]:
+    """Gradient-norm bounds keyed like :func:`step_sizes`: one number bounds every module, a mapping
+    bounds the modules of its keys (algorithm or ``"<algorithm>-<approximator>"``) and no other."""
+    if max_grad_norm is None or isinstance(max_grad_norm, (int, float)):
+        return {a: _check_clip("max_grad_norm", max_grad_norm) for a in ALGORITHMS}
+    specific = {f"{a}-{p.lower()}" for a in ALGORITHMS for p in PRESETS}
+    unknown = set(max_grad_norm) - set(ALGORITHMS) - specific
+    if unknown:
+        raise ValueError(
+            f"Unknown keys in max_grad_norm: {sorted(unknown)}; valid: an algorithm {sorted(ALGORITHMS)} "
+            f"or '<algorithm>-<approximator>' with approximator in {[p.lower() for p in PRESETS]}."
+        )
+    return {a: None for a in ALGORITHMS} | {k: _check_clip(f"max_grad_norm[{k!r}]", v) for k, v in max_grad_norm.items()}
+
+
+def _check_clip(name: str, value):
+    if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0):
+        raise ValueError(f"{name} must be a number > 0 or None (no clipping), got {value!r}.")
+    return None if value is None else float(value)
+
+
 class CRAIL:
     """Trains every module off-policy from shared replay data; acts through their mixture.
 
@@ -123,7 +144,7 @@ class CRAIL:
         mixing_value: str = "soft",
         reinforce_kwargs: Mapping | None = None,
         fixed_value_preset: str = "NN",
-        max_grad_norm: float | None = None,
+        max_grad_norm: float | Mapping[str, float | None] | None = None,
         compile: bool = False,
     ) -> "CRAIL":
         """Builds the modules from a short description.
@@ -159,7 +180,10 @@ class CRAIL:
                 the entropy bonus) or ``"no_entropy"`` (see ``SACBCLoss``).
             reinforce_kwargs (mapping): extra ``ISReinforceLoss`` arguments
                 (``weighting``, ``truncation``, ``baseline``).
-            max_grad_norm (float, optional): gradient clipping for every module.
+            max_grad_norm (float or mapping, optional): gradient-norm clipping: one
+                number for every module, or by algorithm or ``"<algorithm>-<approximator>"``
+                (most specific wins; modules of no key are not clipped), e.g.
+                ``{"reinforce": 10.0}``. Defaults to ``None`` (no clipping).
             compile (bool): ``torch.compile`` every module's loss and the
                 mixture's BC sampling (see ``LearningModule``). Defaults to ``False``.
 
@@ -179,6 +203,7 @@ class CRAIL:
         if seq_len < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len!r}.")
         lrs = step_sizes(lr)
+        clips = grad_clips(max_grad_norm)
         sac_kwargs = {"num_qvalue_nets": 1, "mixing_value": mixing_value, **(sac_kwargs or {})}
         sac2_kwargs = {**SAC2_DEFAULTS, "mixing_value": mixing_value, **(sac2_kwargs or {})}
         reinforce_kwargs = dict(reinforce_kwargs or {})
@@ -217,7 +242,7 @@ class CRAIL:
                 LearningModule(
                     name, algorithm, actor, loss,
                     torch.optim.Adam(loss.parameters(), lr=step_size(lrs, algorithm, preset), fused=True),
-                    updater, max_grad_norm, compile,
+                    updater, step_size(clips, algorithm, preset), compile,
                 )
             )
         for name, policy in (fixed or {}).items():
@@ -229,7 +254,7 @@ class CRAIL:
             learning.append(
                 LearningModule(
                     name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=lrs["fixed"], fused=True), None,
-                    max_grad_norm, compile,
+                    clips["fixed"], compile,
                 )
             )
         if not learning:

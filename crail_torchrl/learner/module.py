@@ -50,7 +50,9 @@ class LearningModule:
             (a fixed controller uses ``ISReinforceLoss`` for its V only).
         optimizer (torch.optim.Optimizer): over ``loss.parameters()``.
         target_updater (SoftUpdate, optional): stepped after every update.
-        max_grad_norm (float, optional): gradient clipping. Defaults to ``None``.
+        max_grad_norm (float, optional): clips the norm of the module's whole
+            gradient; the update's output then holds ``grad_norm`` (before
+            clipping) and ``grad_clipped`` (1 if it was clipped). Defaults to ``None``.
         compile (bool): run the loss's forward (and so its backward) through
             ``torch.compile``. The first update compiles (tens of seconds on
             a CPU); later ones are faster (``docs/results.md``). The
@@ -106,13 +108,17 @@ class LearningModule:
                 raise NonFiniteLossError(self.name, term, out[term].detach())
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
-        if self.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.max_grad_norm)
+        grad_norm = None
+        if self.max_grad_norm is not None:  # the norm before clipping, logged with the fraction clipped
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.max_grad_norm).detach()
         self.optimizer.step()
         if self.target_updater is not None:
             self.target_updater.step()
         self.num_updates += 1
         out = out.detach()
+        if grad_norm is not None:
+            out.set("grad_norm", grad_norm)
+            out.set("grad_clipped", (grad_norm > self.max_grad_norm).float())
         if self.algorithm == "fixed":
             out = out.exclude("loss_actor", "loss_bc")
         return out

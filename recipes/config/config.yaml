@@ -45,7 +45,8 @@ agent:
                              # (each reward by the ratio up to its step) or per sequence (Eq. 4, the paper's),
                              # x multiple | truncated | self_normalized
   truncation: 10.0           # C of the truncated ratio min(rho, C)
-  max_grad_norm: 10.0        # gradient clipping for every module (null: none)
+  max_grad_norm:             # gradient-norm clipping by algorithm or algorithm_approximator; a module of no
+    reinforce: 10.0          # key is not clipped (as torchrl's SAC and DDPG recipes). A number clips every module.
 
 collector:
   total_frames: 6000         # environment steps in all
