@@ -103,15 +103,11 @@ def build(cfg: DictConfig):
         seq_len=agent.seq_len, exploration_scale=agent.exploration_scale,
         lr={key.replace("_", "-"): value for key, value in agent.lr.items()},
         sac_kwargs={"num_qvalue_nets": agent.num_qvalue_nets}, mixing_value=agent.mixing_value,
-        reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation},
+        reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation, "value_loss": exp.value_loss},
         max_grad_norm=({key.replace("_", "-"): value for key, value in agent.max_grad_norm.items()}
                        if isinstance(agent.max_grad_norm, DictConfig) else agent.max_grad_norm),
         compile=cfg.compile,
     )
-    if exp.weighting.endswith("truncated"):  # CLIS's ratio pi_i / pi_selected
-        for m in crail.modules.values():
-            if m.data == "sequences":
-                m.loss.set_keys(behaviour_log_prob="selected_log_prob")
     primer = crail.mixture.make_tensordict_primer()
     if primer is not None:
         env.append_transform(primer)

@@ -293,3 +293,26 @@ def test_bad_gradient_clipping_names_the_key_and_the_choices():
         _setup(["sac-nn"], max_grad_norm={"dqn": 1.0})
     with pytest.raises(ValueError, match=r"max_grad_norm\['sac'\] must be a number > 0 or None.*-1"):
         _setup(["sac-nn"], max_grad_norm={"sac": -1})
+
+
+def test_episodic_ratios_use_the_density_of_the_module_chosen_for_the_episode():
+    # Alg. 2: one module acts for a whole episode, so given that choice the behaviour density of a
+    # window is pi_selected; a module's own windows then have log rho = 0 exactly at every step
+    env = make_env("halfcheetah", seed=0, max_episode_steps=2 * T)
+    obs_dim, spec = env.observation_spec["observation"].shape[-1], env.full_action_spec["action"]
+    crail = CRAIL.build(["reinforce-base", "reinforce-rbf"], obs_dim, spec, mode="episodic", seq_len=T, beta=0.0)
+    assert all(m.loss.tensor_keys.behaviour_log_prob == "selected_log_prob" for m in crail.modules.values())
+    stepwise = CRAIL.build(["reinforce-base"], obs_dim, spec, seq_len=T)
+    assert stepwise.modules["reinforce_base"].loss.tensor_keys.behaviour_log_prob == "action_log_prob"
+    env.append_transform(crail.mixture.make_tensordict_primer())
+    collector = Collector(env, crail.mixture, frames_per_batch=8 * T, total_frames=8 * T)
+    data = next(iter(collector))
+    collector.shutdown()
+    component = data[crail.mixture.component_key]
+    for i, m in enumerate(crail.modules.values()):
+        own = component == i
+        assert own.any() and (~own).any()
+        log_pi = m.actor.log_density(data, data["action"])
+        log_rho = log_pi - data["selected_log_prob"]
+        assert log_rho[own].abs().max() < 1e-4  # pi_i / pi_i, by hand
+        assert (log_rho[~own] != 0).all()

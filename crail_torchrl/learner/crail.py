@@ -277,6 +277,11 @@ class CRAIL:
         for m in learning:
             if m.algorithm != "fixed":
                 m.loss.set_behaviour_policy(bc_target)
+            # the behaviour density in the ratios (Eq. 4): an episodic mixture (Alg. 2) acts with the module it
+            # chose at x_0 for the whole episode, so the density of the window's actions, given that choice, is
+            # pi_selected, not the per-step mixture; CLIS's truncated ratio is pi_i / pi_selected (docs/losses.md)
+            if m.data == "sequences" and (mode == "episodic" or m.loss.weighting.endswith("truncated")):
+                m.loss.set_keys(behaviour_log_prob="selected_log_prob")
         return cls(learning, mixture, seq_len, compile)
 
     # ------------------------------------------------------------------ training

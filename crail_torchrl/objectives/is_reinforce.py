@@ -21,6 +21,7 @@ SEQUENCE_WEIGHTINGS = ("multiple", "truncated", "self_normalized")
 PER_DECISION_WEIGHTINGS = tuple(f"per_decision_{w}" for w in SEQUENCE_WEIGHTINGS)
 WEIGHTINGS = SEQUENCE_WEIGHTINGS + PER_DECISION_WEIGHTINGS
 BASELINES = ("mean", "value", "none")
+VALUE_LOSSES = ("target", "weighted")
 
 
 class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
@@ -68,6 +69,16 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
       ``G_t = sum_{t'>=t} gamma^{t'-t} r_t'``. Per-decision:
       ``Y_t = sum_{t'>=t} gamma^{t'-t} w(rho_{t:t'}) r_t'`` (self-normalised
       over the batch for each pair ``(t, t')``).
+    - ``value_loss="weighted"`` replaces Eq. 7's importance-weighted target
+      by an importance-weighted regression on the plain return:
+      ``loss_value = 1/2 mean_{k,t} c_t^k (V_i(x_t^k) - G_t^k)^2`` with
+      ``c_t = min(1, rho_{t:T-1})``, the ratio of the rest of the window
+      truncated at 1 (the regression's minimiser is the weighted mean of
+      the returns, whatever the weights' scale). A window another module
+      generated weighs ~0 and leaves V_i where it is, where Eq. 7 pulls
+      V_i towards 0 (target ~0) and a self-normalised target pulls it to
+      that window's return. It suits the episodic mixture (Alg. 2), whose
+      windows each come from one module (ratio exactly 1 for it).
     - **Bootstrap** (``bootstrap=``): the Monte Carlo target stops at the end
       of the window, so ``Y_t`` covers T - t steps only. With ``bootstrap``
       the tail is added: ``gamma^{T-t} w(rho_{t:T-1}) V_i(x_T)``, with
@@ -113,6 +124,9 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
             weightings. Defaults to 30. The self-normalised weightings need
             no clamp.
         baseline (str): ``"mean"``, ``"value"`` or ``"none"``. Defaults to ``"mean"``.
+        value_loss (str): ``"target"`` (Eq. 7: regress V_i on the weighted
+            target ``Y_t``) or ``"weighted"`` (regress V_i on the return,
+            each step weighted by ``min(1, rho_{t:T-1})``). Defaults to ``"target"``.
         bootstrap (bool, optional): add ``gamma^{T-t} w V_i(x_T)`` to the V
             targets. Defaults to ``None``: on for the per-decision
             weightings, off for the sequence weightings (Eq. 7 as printed).
@@ -194,6 +208,7 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
         truncation: float = 10.0,
         max_log_ratio: float = 30.0,
         baseline: str = "mean",
+        value_loss: str = "target",
         bootstrap: bool | None = None,
         bc_coef: float = 0.0,
         behaviour_policy: TensorDictModuleBase | None = None,
@@ -204,6 +219,8 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
             raise ValueError(f"Unknown weighting {weighting!r}; valid weightings: {list(WEIGHTINGS)}.")
         if baseline not in BASELINES:
             raise ValueError(f"Unknown baseline {baseline!r}; valid baselines: {list(BASELINES)}.")
+        if value_loss not in VALUE_LOSSES:
+            raise ValueError(f"Unknown value_loss {value_loss!r}; valid value losses: {list(VALUE_LOSSES)}.")
         if bootstrap not in (None, True, False):
             raise ValueError(f"Unknown bootstrap {bootstrap!r}; valid values: [None, True, False].")
         if not 0 <= gamma <= 1:
@@ -220,6 +237,7 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
         self.log_truncation = math.log(truncation)
         self.max_log_ratio = check_coef("max_log_ratio", max_log_ratio)
         self.baseline = baseline
+        self.value_loss = value_loss
         self._init_bc(bc_coef, behaviour_policy, bc_num_samples)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -310,7 +328,11 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
         else:
             loss_actor, b, w, target = self._sequence_terms(log_pi, log_step_ratio, reward, valid, pred, tail, returns)
             zero_frac = (w == 0).to(reward.dtype).mean()
-        loss_value = 0.5 * ((pred - target).pow(2) * maskf).sum() / maskf.sum()
+        value_weight = maskf
+        if self.value_loss == "weighted":
+            weight, target = self._weighted_value_terms(log_step_ratio, reward, valid, tail)
+            value_weight = maskf * weight
+        loss_value = 0.5 * ((pred - target).pow(2) * value_weight).sum() / maskf.sum()
 
         with torch.no_grad():
             all_valid = torch.ones_like(log_rho, dtype=torch.bool)
@@ -375,6 +397,18 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
         w_t = self._weights(log_rho_to_go, valid)
         target = (w_t * reward_to_go).detach()
         return loss_actor, b.mean(), w, target
+
+    @torch.no_grad()
+    def _weighted_value_terms(self, log_step_ratio, reward, valid, tail):
+        """``value_loss="weighted"``: the weights ``min(1, rho_{t:T-1})`` and the returns ``G_t`` (+ tail)."""
+        T = reward.shape[-1]
+        maskf = valid.to(reward.dtype)
+        weight = log_step_ratio.flip(-1).cumsum(-1).flip(-1).clamp(max=0.0).exp()
+        returns = (reward * maskf) @ self._discount_matrix(T, reward).T
+        if tail is not None:
+            steps_left = valid.sum(-1, keepdim=True) - torch.arange(T, device=reward.device)
+            returns = returns + self.gamma ** steps_left.clamp_min(0) * tail[:, None] * maskf
+        return weight, returns
 
     def _per_decision_terms(self, log_pi, log_step_ratio, reward, valid, pred, tail):
         """Per-decision importance sampling (Precup et al. 2000) of Eq. 3 and Eq. 7."""

@@ -44,6 +44,8 @@ agent:
   weighting: per_decision_self_normalized  # REINFORCE importance weights (docs/losses.md): per-decision
                              # (each reward by the ratio up to its step) or per sequence (Eq. 4, the paper's),
                              # x multiple | truncated | self_normalized
+  value_loss: target         # V of REINFORCE and fixed controllers: target (Eq. 7, V on the weighted return) |
+                             # weighted (V on the return, each step weighted by min(1, rho); the cpg experiment's)
   truncation: 10.0           # C of the truncated ratio min(rho, C)
   max_grad_norm:             # gradient-norm clipping by algorithm or algorithm_approximator; a module of no
     reinforce: 10.0          # key is not clipped (as torchrl's SAC and DDPG recipes). A number clips every module.

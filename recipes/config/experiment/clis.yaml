@@ -5,3 +5,4 @@ fixed: []
 mode: stepwise
 bc_coef: 0.0
 weighting: ${agent.weighting}
+value_loss: ${agent.value_loss}

@@ -5,3 +5,4 @@ fixed: []
 mode: episodic
 bc_coef: 0.0
 weighting: truncated
+value_loss: ${agent.value_loss}

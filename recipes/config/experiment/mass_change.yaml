@@ -6,4 +6,5 @@ fixed: []
 mode: stepwise
 bc_coef: ${agent.bc_coef}
 weighting: ${agent.weighting}
+value_loss: ${agent.value_loss}
 mass_change_fraction: 0.5      # when mass_change.frame is null: change at this fraction of collector.total_frames

@@ -5,3 +5,4 @@ fixed: []
 mode: stepwise
 bc_coef: ${agent.bc_coef}
 weighting: ${agent.weighting}
+value_loss: ${agent.value_loss}

@@ -6,3 +6,4 @@ fixed: []
 mode: stepwise
 bc_coef: 0.0                 # pi_bar = pi_i: the KL is 0
 weighting: ${agent.weighting}
+value_loss: ${agent.value_loss}
