@@ -63,6 +63,14 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(
             f"Unknown agent.sequence_sampler {cfg.agent.sequence_sampler!r}; valid samplers: {list(SEQUENCE_SAMPLERS)}."
         )
+    try:
+        device = torch.device(cfg.device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"Unknown device {cfg.device!r}; valid devices: 'cpu', 'cuda', 'cuda:<index>'.") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={cfg.device!r} but torch.cuda.is_available() is False here; use device=cpu.")
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"Unsupported device {cfg.device!r}; valid devices: 'cpu', 'cuda', 'cuda:<index>'.")
     if not isinstance(cfg.compile, bool):
         raise ValueError(f"compile must be true or false, got {cfg.compile!r}.")
     if cfg.eval.episodes < 0:
@@ -106,14 +114,15 @@ def build(cfg: DictConfig):
         reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation, "value_loss": exp.value_loss},
         max_grad_norm=({key.replace("_", "-"): value for key, value in agent.max_grad_norm.items()}
                        if isinstance(agent.max_grad_norm, DictConfig) else agent.max_grad_norm),
-        compile=cfg.compile,
+        compile=cfg.compile, device=cfg.device,
     )
     primer = crail.mixture.make_tensordict_primer()
     if primer is not None:
         env.append_transform(primer)
         eval_env.append_transform(primer.clone())
     transitions, sequences = make_replay_buffers(
-        cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len, sequence_sampler=agent.sequence_sampler
+        cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len, sequence_sampler=agent.sequence_sampler,
+        device=cfg.device,
     )
     return env, eval_env, crail, transitions, sequences
 
@@ -132,7 +141,7 @@ def evaluate(policy, env, episodes: int, max_steps: int, exploration: Exploratio
     returns = []
     with set_exploration_type(exploration):
         for _ in range(episodes):
-            td = env.rollout(max_steps, policy, break_when_any_done=True)
+            td = env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=True)
             returns.append(td["next", "reward"].sum().item())
     return sum(returns) / max(len(returns), 1)
 
@@ -257,8 +266,10 @@ def run(cfg: DictConfig) -> dict:
         for policy, frames in ((UniformRandomPolicy(spec), random_left), (crail.mixture, remaining - random_left)):
             if frames <= 0:
                 continue
+            # envs on the CPU; the policy, the data it stores and the updates on cfg.device
             collector = Collector(env, policy, frames_per_batch=min(cfg.collector.frames_per_batch, frames),
-                                  total_frames=frames, exploration_type=ExplorationType.RANDOM)
+                                  total_frames=frames, exploration_type=ExplorationType.RANDOM,
+                                  env_device="cpu", policy_device=cfg.device, storing_device=cfg.device)
             top = offset
             for data in collector:
                 ids = data["collector", "traj_ids"] + offset

@@ -323,15 +323,15 @@ def test_real_mixture_reinforce_modules_get_a_policy_gradient(real_batches, labe
 
 @pytest.mark.parametrize("weighting", ["per_decision_self_normalized", "multiple"])
 def test_weighted_value_loss_by_hand(weighting):
-    # value_loss="weighted": 1/2 mean_{k,t} min(1, rho_{t:T-1}) (V(x_t) - G_t)^2, G_t with the tail
-    # gamma^{T-t} V(x_T); d/dc_j = min(1, rho_{t:T-1}) (c_j - G_j) / n
+    # value_loss="weighted": 1/2 mean_{k,t} min(1, rho(h_k)) (V(x_t) - G_t)^2, G_t with the tail
+    # gamma^{T-t} V(x_T); d/dc_j = min(1, rho(h_k)) (c_j - G_j) / n
     loss = ISReinforceLoss(_actor(), _critic(), gamma=GAMMA, weighting=weighting, value_loss="weighted", bootstrap=True)
     out, _, g_value, _ = _per_step_grads(loss, _batch(terminated=[[False] * T] * B))
     log_pi = [[_log_pi(3 * k + t, U[k][t]) for t in range(T)] for k in range(B)]
     expected = np.zeros((B, T))
     for k in range(B):
         for t in range(T):
-            c = min(1.0, math.exp(sum(log_pi[k][u] - LOG_MU[k][u] for u in range(t, T))))
+            c = min(1.0, math.exp(sum(log_pi[k][u] - LOG_MU[k][u] for u in range(T))))
             g = sum(GAMMA ** (u - t) * R[k][u] for u in range(t, T)) + GAMMA ** (T - t) * C[6 + k]
             expected[k, t] = c * (C[3 * k + t] - g) / (B * T)
     np.testing.assert_allclose(g_value, expected, rtol=1e-4, atol=1e-7)

@@ -316,3 +316,26 @@ def test_episodic_ratios_use_the_density_of_the_module_chosen_for_the_episode():
         log_rho = log_pi - data["selected_log_prob"]
         assert log_rho[own].abs().max() < 1e-4  # pi_i / pi_i, by hand
         assert (log_rho[~own] != 0).all()
+
+
+def test_device_places_every_network_optimiser_and_storage():
+    # the code path of device="cuda", run on the CPU: every tensor of the learner and of the storage
+    # is created on, or moved to, the device asked for
+    env = make_env("halfcheetah", seed=0)
+    obs_dim, spec = env.observation_spec["observation"].shape[-1], env.full_action_spec["action"]
+    device = torch.device("cpu")
+    crail = CRAIL.build(["sac-rbf", "dpg-nn", "reinforce-base"], obs_dim, spec, seq_len=T, device=device,
+                        fixed={"sine": FixedPolicy(lambda obs: torch.sin(obs[..., :6]), spec)})
+    for m in crail.modules.values():
+        assert {p.device for p in m.loss.parameters()} | {b.device for b in m.loss.buffers()} == {device}
+    transitions, sequences = make_replay_buffers(100, 8, 2, T, device=device, sequence_sampler="window")
+    assert transitions.storage.device == device
+    collector = Collector(env, crail.mixture, frames_per_batch=2 * T, total_frames=2 * T,
+                          env_device="cpu", policy_device=device, storing_device=device)
+    for data in collector:
+        transitions.extend(data.reshape(-1))
+    collector.shutdown()
+    out = crail.update(transitions.sample(), sample_sequences(sequences))
+    assert set(out) == {"sac_rbf", "dpg_nn", "reinforce_base", "sine"}
+    assert all(m.optimizer.state for m in crail.modules.values())
+    assert {s["exp_avg"].device for m in crail.modules.values() for s in m.optimizer.state.values()} == {device}

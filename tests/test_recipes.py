@@ -139,6 +139,10 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_p
         ("logger.backend=mlflow", "Unknown logger 'mlflow'"),
         ("compile=maybe", "compile must be true or false, got 'maybe'"),
         ("agent.sequence_sampler=episodes", "Unknown agent.sequence_sampler 'episodes'; valid samplers"),
+        ("device=gpu", "Unknown device 'gpu'; valid devices: 'cpu', 'cuda'"),
+        ("device=mps", "Unsupported device 'mps'; valid devices"),
+        pytest.param("device=cuda", "device='cuda' but torch.cuda.is_available\\(\\) is False",
+                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")),
     ],
 )
 def test_bad_overrides_fail_at_start_up(tmp_path, override, message):

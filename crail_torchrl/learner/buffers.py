@@ -1,6 +1,7 @@
 """One replay storage D, two views of it: random transitions and sequences of length T."""
 from __future__ import annotations
 
+import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 
@@ -20,6 +21,7 @@ def make_replay_buffers(
     *,
     traj_key=("collector", "traj_ids"),
     sequence_sampler: str = "slice",
+    device: torch.device | str | None = None,
 ) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
     """Two ``TensorDictReplayBuffer`` s over one ``LazyTensorStorage``.
 
@@ -41,6 +43,9 @@ def make_replay_buffers(
             steps). ``"window"``: :class:`EpisodeWindowSampler`, T steps from
             any start, running past the episode's end (masked by the loss):
             for tasks whose episodes end early.
+        device: where the storage lives (``LazyTensorStorage(device=)``);
+            samples come out on it. Defaults to ``None``: the device of the
+            first data written.
 
     Examples:
         >>> import torch
@@ -57,7 +62,7 @@ def make_replay_buffers(
             raise ValueError(f"{name} must be >= 1, got {value!r}.")
     if sequence_sampler not in SEQUENCE_SAMPLERS:
         raise ValueError(f"Unknown sequence_sampler {sequence_sampler!r}; valid samplers: {list(SEQUENCE_SAMPLERS)}.")
-    storage = LazyTensorStorage(capacity)
+    storage = LazyTensorStorage(capacity, device=device)
     transitions = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size)
     if sequence_sampler == "slice":
         sampler = SliceSampler(slice_len=seq_len, traj_key=traj_key, strict_length=True)

@@ -146,6 +146,7 @@ class CRAIL:
         fixed_value_preset: str = "NN",
         max_grad_norm: float | Mapping[str, float | None] | None = None,
         compile: bool = False,
+        device: torch.device | str | None = None,
     ) -> "CRAIL":
         """Builds the modules from a short description.
 
@@ -186,6 +187,9 @@ class CRAIL:
                 ``{"reinforce": 10.0}``. Defaults to ``None`` (no clipping).
             compile (bool): ``torch.compile`` every module's loss and the
                 mixture's BC sampling (see ``LearningModule``). Defaults to ``False``.
+            device (torch.device or str, optional): where every network, its
+                optimiser state and its targets live (``"cuda"``); the
+                mixture then acts on that device too. Defaults to the CPU.
 
         Examples:
             >>> from torchrl.data import Bounded
@@ -198,6 +202,7 @@ class CRAIL:
         """
         if obs_dim is None or action_spec is None:
             raise ValueError("build() needs obs_dim and action_spec (e.g. from make_env).")
+        device = torch.device("cpu") if device is None else torch.device(device)
         bc_coef = check_coef("bc_coef", bc_coef)
         check_coef("beta", beta)
         if seq_len < 1:
@@ -234,6 +239,7 @@ class CRAIL:
                 loss = ISReinforceLoss(
                     actor, make_critic(preset, "V", obs_dim), gamma=gamma, bc_coef=bc_coef, **reinforce_kwargs
                 )
+            loss.to(device)  # before the optimiser: Adam's state follows its parameters' device
             updater = None
             if algorithm in ("sac", "sac2", "dpg"):
                 loss.make_value_estimator(gamma=gamma)
@@ -250,7 +256,8 @@ class CRAIL:
                 raise ValueError(f"fixed controller name {name!r} is already a module name.")
             loss = ISReinforceLoss(
                 policy, make_critic(fixed_value_preset, "V", obs_dim), gamma=gamma, bc_coef=0.0, **reinforce_kwargs
-            )
+            ).to(device)
+            policy.to(device)  # a controller's own buffers (the CPG's amplitudes, phases)
             learning.append(
                 LearningModule(
                     name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=lrs["fixed"], fused=True), None,

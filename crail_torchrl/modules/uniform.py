@@ -47,8 +47,9 @@ class UniformRandomPolicy(TensorDictModuleBase):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         shape = (*tensordict.batch_size, self.action_dim)
-        action = (torch.rand(shape) * 2 - 1).clamp(-1 + 1e-6, 1 - 1e-6)
-        log_prob = torch.full(tensordict.batch_size, -self.action_dim * math.log(2.0))
+        device = tensordict.device
+        action = (torch.rand(shape, device=device) * 2 - 1).clamp(-1 + 1e-6, 1 - 1e-6)
+        log_prob = torch.full(tensordict.batch_size, -self.action_dim * math.log(2.0), device=device)
         tensordict.set("action", action)
         tensordict.set("action_log_prob", log_prob)
         tensordict.set("selected_log_prob", log_prob.clone())

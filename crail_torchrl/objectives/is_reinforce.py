@@ -71,14 +71,15 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
       over the batch for each pair ``(t, t')``).
     - ``value_loss="weighted"`` replaces Eq. 7's importance-weighted target
       by an importance-weighted regression on the plain return:
-      ``loss_value = 1/2 mean_{k,t} c_t^k (V_i(x_t^k) - G_t^k)^2`` with
-      ``c_t = min(1, rho_{t:T-1})``, the ratio of the rest of the window
-      truncated at 1 (the regression's minimiser is the weighted mean of
-      the returns, whatever the weights' scale). A window another module
-      generated weighs ~0 and leaves V_i where it is, where Eq. 7 pulls
-      V_i towards 0 (target ~0) and a self-normalised target pulls it to
-      that window's return. It suits the episodic mixture (Alg. 2), whose
-      windows each come from one module (ratio exactly 1 for it).
+      ``loss_value = 1/2 mean_{k,t} c^k (V_i(x_t^k) - G_t^k)^2`` with
+      ``c = min(1, rho(h))``, the ratio of the whole window truncated at 1:
+      a regression under module i's own distribution of windows (whose
+      minimiser is the weighted mean of the returns, whatever the weights'
+      scale). A window another module generated weighs ~0 and leaves V_i
+      where it is, where Eq. 7 pulls V_i towards 0 (target ~0) and a
+      self-normalised target pulls it to that window's return. It suits
+      the episodic mixture (Alg. 2), whose windows each come from one
+      module (ratio exactly 1 for it).
     - **Bootstrap** (``bootstrap=``): the Monte Carlo target stops at the end
       of the window, so ``Y_t`` covers T - t steps only. With ``bootstrap``
       the tail is added: ``gamma^{T-t} w(rho_{t:T-1}) V_i(x_T)``, with
@@ -126,7 +127,7 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
         baseline (str): ``"mean"``, ``"value"`` or ``"none"``. Defaults to ``"mean"``.
         value_loss (str): ``"target"`` (Eq. 7: regress V_i on the weighted
             target ``Y_t``) or ``"weighted"`` (regress V_i on the return,
-            each step weighted by ``min(1, rho_{t:T-1})``). Defaults to ``"target"``.
+            each window weighted by ``min(1, rho(h))``). Defaults to ``"target"``.
         bootstrap (bool, optional): add ``gamma^{T-t} w V_i(x_T)`` to the V
             targets. Defaults to ``None``: on for the per-decision
             weightings, off for the sequence weightings (Eq. 7 as printed).
@@ -400,10 +401,10 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
 
     @torch.no_grad()
     def _weighted_value_terms(self, log_step_ratio, reward, valid, tail):
-        """``value_loss="weighted"``: the weights ``min(1, rho_{t:T-1})`` and the returns ``G_t`` (+ tail)."""
+        """``value_loss="weighted"``: the weights ``min(1, rho(h))`` and the returns ``G_t`` (+ tail)."""
         T = reward.shape[-1]
         maskf = valid.to(reward.dtype)
-        weight = log_step_ratio.flip(-1).cumsum(-1).flip(-1).clamp(max=0.0).exp()
+        weight = log_step_ratio.sum(-1, keepdim=True).clamp(max=0.0).exp().expand_as(reward)
         returns = (reward * maskf) @ self._discount_matrix(T, reward).T
         if tail is not None:
             steps_left = valid.sum(-1, keepdim=True) - torch.arange(T, device=reward.device)

@@ -80,6 +80,7 @@ mass_change:                 # section 4.2: scale one body's mass at a frame
   scale: 3.0
 
 threads: 1                   # torch intra-op threads
+device: cpu                  # networks, replay storage and updates: cpu | cuda | cuda:<index> (envs stay on the CPU)
 compile: false               # torch.compile every module's loss and the BC sampling (a few minutes
                              # of compilation first, then ~1.4x faster updates: docs/results.md)
 
