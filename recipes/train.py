@@ -100,7 +100,10 @@ def make_fixed_controllers(cfg: DictConfig, env) -> dict:
 def build(cfg: DictConfig):
     """The envs, the learner and the two views of the replay buffer."""
     exp, agent = cfg.experiment, cfg.agent
-    env = make_env(cfg.env.task, cfg.env.backend, seed=cfg.seed, max_episode_steps=cfg.env.max_episode_steps)
+    # Alg. 2 (episodic) runs episodes of T steps (its line 7); stepwise runs keep the task's own limit
+    steps = cfg.env.max_episode_steps
+    steps = agent.seq_len if steps is None and exp.mode == "episodic" else steps
+    env = make_env(cfg.env.task, cfg.env.backend, seed=cfg.seed, max_episode_steps=steps)
     eval_env = make_env(cfg.env.task, cfg.env.backend, seed=cfg.seed + 1000, max_episode_steps=cfg.eval.max_episode_steps)
     spec = env.full_action_spec["action"]
     obs_dim = env.observation_spec["observation"].shape[-1]

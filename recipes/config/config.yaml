@@ -12,7 +12,8 @@ run_dir: runs/${experiment.name}_${env.task}_${env.backend}_s${seed}
 env:
   task: halfcheetah          # hopper | halfcheetah | walker2d | ant, or a raw id (HalfCheetah-v5, cheetah-run)
   backend: gymnasium         # gymnasium | dm_control
-  max_episode_steps: null    # null: the task's own limit (1000 steps)
+  max_episode_steps: null    # training episodes; null: the task's own limit (1000 steps), or T = agent.seq_len
+                             # in episodic experiments (Alg. 2 runs episodes of T steps)
 
 agent:
   beta: 0.05                 # inverse temperature of the mixing weights (Eq. 2)
