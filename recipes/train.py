@@ -11,14 +11,16 @@ A torchrl ``Collector`` runs the mixture behaviour policy (Alg. 1 or 2), one
 ``LazyTensorStorage`` holds the data D, viewed as random transitions (SAC,
 DPG) and as sequences of length T (REINFORCE, fixed controllers' V), and
 every module is updated from it. Rerunning the same command resumes from
-the run folder's checkpoint.
+the run folder's checkpoint, with every CSV log row written exactly once
+(docs/reliability.md).
 """
 from __future__ import annotations
 
+import copy
 import importlib.util
 import json
 import math
-import shutil
+import os
 import time
 import warnings
 from pathlib import Path
@@ -26,13 +28,19 @@ from pathlib import Path
 import hydra
 import torch
 import tqdm
-from omegaconf import DictConfig, OmegaConf
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import get_logger
 
 from crail_torchrl.envs import make_env, resolve_task, scale_body_mass
 from crail_torchrl.learner import SEQUENCE_SAMPLERS, CRAIL, make_replay_buffers, parse_module, sample_sequences
+from crail_torchrl.learner.checkpoint import (
+    CheckpointError, buffer_state, checkpoint_info, find_checkpoint, load_buffer_state, load_checkpoint_files,
+    recover_checkpoint,
+)
+from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_folder
 from crail_torchrl.modules import UniformRandomPolicy
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg
 
@@ -40,6 +48,12 @@ EXPERIMENTS = ("crail", "clis", "clis_original", "single", "mass_change", "cpg",
 FIXED_CONTROLLERS = ("cpg",)
 LOGGERS = ("csv", "tensorboard", "wandb")
 CHECKPOINT = "checkpoint"
+CONFIG_DIR = Path(__file__).resolve().with_name("config")
+# keys that may differ when a run is resumed (a prefix ending in "." covers its group); any other
+# difference is refused. hydra.* (launcher, sweeper, output folders) is not part of the run's config.
+RESUMABLE_KEYS = ("collector.total_frames", "eval.", "logger.", "checkpoint.", "threads", "compile", "device", "run_dir")
+# experiment keys that follow an agent.* default unless the experiment fixes them (clis: bc_coef = 0)
+EXPERIMENT_OWNED = ("bc_coef", "weighting", "value_loss")
 
 
 # ----------------------------------------------------------------------------- set-up
@@ -83,17 +97,113 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"collector.updates_per_frame must be >= 0, got {cfg.collector.updates_per_frame!r}.")
 
 
+def check_experiment_overrides(cfg: DictConfig) -> None:
+    """An ``agent.*`` override that the experiment ignores (it fixes that key itself) is an error."""
+    defaults = OmegaConf.load(CONFIG_DIR / "config.yaml").agent
+    for key in EXPERIMENT_OWNED:
+        if key not in cfg.experiment or OmegaConf.is_interpolation(cfg.experiment, key):
+            continue  # the experiment follows agent.<key>
+        fixed, asked = cfg.experiment[key], cfg.agent[key]
+        if asked != defaults[key] and asked != fixed:
+            raise ValueError(
+                f"experiment={cfg.experiment.name} fixes experiment.{key}={fixed!r}, so agent.{key}={asked!r} "
+                f"would be ignored. Set experiment.{key}={asked!r} to change it for this experiment (it then "
+                f"differs from the experiment's definition), or leave agent.{key} at its default {defaults[key]!r}."
+            )
+
+
+def resumable(key: str) -> bool:
+    """Whether config key ``key`` (dotted) may differ when a run is resumed (``RESUMABLE_KEYS``)."""
+    return any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUMABLE_KEYS)
+
+
+def _flat(tree, prefix: str = "") -> dict:
+    if isinstance(tree, dict):
+        out = {}
+        for k, v in tree.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out or {prefix[:-1]: {}}
+    return {prefix[:-1]: tree}
+
+
+def config_changes(saved: dict, cfg: DictConfig) -> tuple[dict, dict]:
+    """``(refused, allowed)``: dotted key -> (saved value, asked value) for every key that differs."""
+    old, new = _flat(saved), _flat(OmegaConf.to_container(cfg, resolve=True))
+    missing = "<absent>"
+    diff = {k: (old.get(k, missing), new.get(k, missing)) for k in sorted(set(old) | set(new)) if old.get(k, missing) != new.get(k, missing)}
+    return {k: v for k, v in diff.items() if not resumable(k)}, {k: v for k, v in diff.items() if resumable(k)}
+
+
+def check_resume(cfg: DictConfig) -> dict:
+    """Refuses to resume a run folder with other hyperparameters; returns the allowed changes.
+
+    The folder's ``config.yaml`` is the configuration the run started with. Only the
+    ``RESUMABLE_KEYS`` may differ (docs/recipes.md); any other difference is a ``ValueError``
+    that lists every differing key as ``saved -> asked``.
+    """
+    path = Path(cfg.run_dir) / "config.yaml"
+    if not path.exists():
+        return {}
+    refused, allowed = config_changes(OmegaConf.to_container(OmegaConf.load(path), resolve=True), cfg)
+    if refused:
+        lines = "\n".join(f"  {k}: {a!r} -> {b!r}" for k, (a, b) in refused.items())
+        raise ValueError(
+            f"{cfg.run_dir} holds a run made with other hyperparameters (saved -> asked):\n{lines}\n"
+            f"Resuming may change only {list(RESUMABLE_KEYS)}. Choose another run_dir= for a new run, or rerun "
+            f"with the saved values ({path})."
+        )
+    return allowed
+
+
+def check_run_matches(run_dir: Path, meta: dict) -> None:
+    """A run folder may only be resumed by the configuration that made it (``run.json``)."""
+    path = run_dir / "run.json"
+    if not path.exists():
+        return
+    old = json.loads(path.read_text())
+    diff = {k: (old.get(k), meta[k]) for k in ("experiment", "task_id", "backend", "seed", "modules") if old.get(k) != meta[k]}
+    if diff:
+        raise ValueError(f"{run_dir} holds another run ({diff}, as (saved, asked)); choose another run_dir=.")
+
+
+def preflight(cfg: DictConfig) -> dict:
+    """Every check that needs no env and writes nothing: the values, the experiment's own keys, and
+    whether the run folder may be resumed by this configuration. Returns the allowed changes."""
+    validate(cfg)
+    check_experiment_overrides(cfg)
+    return check_resume(cfg)
+
+
+class Preflight(Callback):
+    """Runs :func:`preflight` when hydra has composed the config, before it creates the run folder
+    and writes its own files (``hydra/``, ``train.log``): a bad override leaves the filesystem untouched.
+
+    Hydra turns a callback's exceptions into warnings and goes on, so a failed check exits here
+    (``SystemExit``, status 1) with the error's message.
+    """
+
+    def on_run_start(self, config: DictConfig, **kwargs) -> None:
+        job = copy.deepcopy(config)
+        with read_write(job), open_dict(job):
+            del job["hydra"]
+        try:
+            preflight(job)
+        except ValueError as err:
+            raise SystemExit(f"{type(err).__name__}: {err}") from None
+
+
 def make_fixed_controllers(cfg: DictConfig, env) -> dict:
     """The experiment's fixed controllers; the CPG has shipped parameters for HalfCheetah only."""
     fixed = {}
     for name in cfg.experiment.fixed:
+        scale = cfg.agent.fixed_exploration_scale
         if resolve_task(cfg.env.task, "gymnasium") == "HalfCheetah-v5":
-            fixed[name] = halfcheetah_cpg(cfg.env.backend)
+            fixed[name] = halfcheetah_cpg(cfg.env.backend, exploration_scale=scale)
         else:  # an untuned gait: every joint at 1.5 Hz, neighbours in anti-phase
             dim = env.full_action_spec["action"].shape[-1]
             params = {"frequency": 1.5, "amplitude": [0.5] * dim, "phase": [math.pi * (k % 2) for k in range(dim)],
                       "offset": [0.0] * dim, "dt": env_control_dt(env)}
-            fixed[name] = cpg_policy_from_params(params)
+            fixed[name] = cpg_policy_from_params(params, exploration_scale=scale)
     return fixed
 
 
@@ -161,73 +271,90 @@ def evaluate_all(crail: CRAIL, env, cfg: DictConfig) -> dict[str, float]:
 
 
 # ----------------------------------------------------------------------------- checkpoints
-def save_checkpoint(run_dir: Path, crail: CRAIL, transitions, counters: dict) -> None:
-    """Writes ``checkpoint/`` atomically: a complete new one replaces the old, or nothing changes."""
-    tmp, final, old = run_dir / (CHECKPOINT + ".tmp"), run_dir / CHECKPOINT, run_dir / (CHECKPOINT + ".old")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    torch.save({"learner": crail.state_dict(), "counters": counters, "rng": torch.get_rng_state()}, tmp / "state.pt")
-    # only the filled part of the storage, and where the writer is
-    n = len(transitions)
-    buffer = {"data": transitions.storage[:n] if n else None, "writer": transitions.writer.state_dict()}
-    torch.save(buffer, tmp / "buffer.pt")
-    if final.exists():
-        final.rename(old)
-    tmp.rename(final)
-    shutil.rmtree(old, ignore_errors=True)
+def save_checkpoint(run_dir: Path, crail: CRAIL, transitions, counters: dict, latest_eval: dict | None = None) -> dict:
+    """Writes ``checkpoint/`` atomically (crail_torchrl.learner.checkpoint); returns the bytes of each file."""
+    state = {"learner": crail.state_dict(), "counters": counters, "rng": torch.get_rng_state(),
+             "latest_eval": dict(latest_eval or {})}
+    return save_checkpoint_folder(run_dir / CHECKPOINT, {"state.pt": state, "buffer.pt": buffer_state(transitions)},
+                                  info={"frames": counters["frames"], "stored": len(transitions)})
 
 
 def load_checkpoint(run_dir: Path, crail: CRAIL, transitions) -> dict:
     """Restores the learner, the buffer and the counters; a bad checkpoint is an error that deletes nothing."""
+    return _load_checkpoint(run_dir, crail, transitions)[0]
+
+
+def _load_checkpoint(run_dir: Path, crail: CRAIL, transitions) -> tuple[dict, dict]:
     path = run_dir / CHECKPOINT
+    files = load_checkpoint_files(path, ("state.pt", "buffer.pt"))  # CheckpointError: the file and the cause
+    state = files["state.pt"]
     try:
-        state = torch.load(path / "state.pt", weights_only=False)
         crail.load_state_dict(state["learner"])
-        buffer = torch.load(path / "buffer.pt", weights_only=False)
-        if buffer["data"] is not None:
-            transitions.extend(buffer["data"])
-        transitions.writer.load_state_dict(buffer["writer"])
+        load_buffer_state(transitions, files["buffer.pt"])
         torch.set_rng_state(state["rng"])
         counters = dict(state["counters"])
-    except Exception as err:  # corrupt, truncated, or from another configuration
-        raise RuntimeError(
-            f"cannot resume from {path}: {type(err).__name__}: {err}. The checkpoint and the logs are left as they "
-            f"are; fix the configuration to match the run, or choose another run_dir=."
-        ) from err
-    return counters
+    except (KeyError, ValueError, RuntimeError, TypeError) as err:  # readable, but not what this learner holds
+        raise CheckpointError(path / "state.pt", f"its content does not fit this learner ({type(err).__name__}: {err})") from err
+    return counters, dict(state.get("latest_eval", {}))
 
 
-def truncate_csv_logs(scalars: Path, frames: int) -> None:
-    """Drops log rows past the checkpoint's frame: an interrupted run wrote them, the resumed run rewrites them."""
-    for path in scalars.rglob("*.csv") if scalars.exists() else ():
-        rows = path.read_text().splitlines()
-        keep = [r for r in rows if r.split(",", 1)[0].strip().isdigit() and int(r.split(",", 1)[0]) <= frames]
-        if len(keep) != len(rows):
-            path.write_text("".join(r + "\n" for r in keep))
+# ----------------------------------------------------------------------------- logs
+def _csv_step(row: str) -> int | None:
+    """The step of a ``step,value`` row of torchrl's CSV logger, or ``None`` for anything else."""
+    parts = row.split(",")
+    if len(parts) != 2 or not parts[0].isdigit():
+        return None
+    try:
+        float(parts[1])
+    except ValueError:
+        return None
+    return int(parts[0])
 
 
-def check_run_matches(run_dir: Path, meta: dict) -> None:
-    """A run folder may only be resumed by the configuration that made it."""
-    path = run_dir / "run.json"
-    if not path.exists():
-        return
-    old = json.loads(path.read_text())
-    diff = {k: (old.get(k), meta[k]) for k in ("experiment", "task_id", "backend", "seed", "modules") if old.get(k) != meta[k]}
-    if diff:
-        raise RuntimeError(f"{run_dir} holds another run ({diff}, as (saved, asked)); choose another run_dir=.")
+def truncate_csv_logs(scalars: Path, frames: int) -> int:
+    """Keeps the rows of every CSV log up to ``frames`` (the checkpoint's), complete rows only; returns
+    how many rows were dropped. The resumed run rewrites the later ones, so each step is logged once.
+    A file is rewritten atomically (``os.replace``); a file left with no row is removed."""
+    dropped = 0
+    if not scalars.exists():
+        return 0
+    for leftover in scalars.rglob("*.csv.tmp"):  # a kill during an earlier truncation
+        leftover.unlink()
+    for path in sorted(scalars.rglob("*.csv")):
+        lines = path.read_text().split("\n")
+        rows, cut = lines[:-1], lines[-1]  # ``cut``: a row a kill interrupted (no newline yet)
+        keep = [r for r in rows if (step := _csv_step(r)) is not None and step <= frames]
+        if len(keep) == len(rows) and not cut:
+            continue
+        dropped += len(rows) - len(keep) + bool(cut)
+        if not keep:
+            path.unlink()
+            continue
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(r + "\n" for r in keep))
+        os.replace(tmp, path)
+    return dropped
 
 
 # ----------------------------------------------------------------------------- training
 def run(cfg: DictConfig) -> dict:
     """Trains, evaluates, logs and checkpoints one run; returns the final evaluation."""
-    validate(cfg)
+    allowed = preflight(cfg)  # before anything is written
+    run_dir = Path(cfg.run_dir)
+    found, why = find_checkpoint(run_dir / CHECKPOINT)
+    if found is not None:  # the first lines of a resumed run
+        frame = checkpoint_info(found).get("frames", "?")
+        print(f"resuming {run_dir} from frame {frame}: checkpoint {found} ({why})", flush=True)
+        for key, (a, b) in allowed.items():
+            print(f"  resumed with {key}: {a!r} -> {b!r}", flush=True)
+    elif (run_dir / "logs").exists():
+        print(f"{run_dir} holds no checkpoint: starting at frame 0, its log rows are rewritten", flush=True)
     torch.set_num_threads(cfg.threads)
     # Tiny importance weights make tiny gradients; denormal floats slow CPU
     # matmuls several-fold (REINFORCE x NN: 53 -> 17 ms an update, docs/results.md).
     torch.set_flush_denormal(True)
     torch.manual_seed(cfg.seed)
     warnings.filterwarnings("ignore", category=DeprecationWarning, module="torchrl|tensordict")  # theirs, not ours
-    run_dir = Path(cfg.run_dir)
     env, eval_env, crail, transitions, sequences = build(cfg)
     modules = list(crail.modules)
     meta = {
@@ -235,17 +362,20 @@ def run(cfg: DictConfig) -> dict:
         "backend": cfg.env.backend, "seed": cfg.seed, "modules": modules,
     }
     check_run_matches(run_dir, meta)
-    resume = (run_dir / CHECKPOINT).exists()
     counters = {"frames": 0, "updates": 0, "next_eval": 0, "next_checkpoint": cfg.checkpoint.every_frames, "mass_changed": False}
     traj_offset = 0
-    if resume:
-        counters = load_checkpoint(run_dir, crail, transitions)
-        truncate_csv_logs(run_dir / "logs" / "scalars", counters["frames"])
+    latest_eval: dict[str, float] = {}
+    if found is not None:
+        recover_checkpoint(run_dir / CHECKPOINT)  # after an interrupted write, the folder found above becomes checkpoint/
+        counters, latest_eval = _load_checkpoint(run_dir, crail, transitions)
         if len(transitions):  # new trajectory ids must not continue a stored trajectory
             traj_offset = int(transitions.storage[: len(transitions)]["collector", "traj_ids"].max()) + 1
+    # rows past the checkpoint's frame (all of them without a checkpoint) came from an interrupted run
+    truncate_csv_logs(run_dir / "logs" / "scalars", counters["frames"])
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "run.json").write_text(json.dumps(meta, indent=1))
-    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    if not (run_dir / "config.yaml").exists():  # the configuration the run started with, kept on resume
+        (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     logger = get_logger(cfg.logger.backend, logger_name=str(run_dir), experiment_name="logs")
 
     change_at = mass_change_frame(cfg)
@@ -258,7 +388,6 @@ def run(cfg: DictConfig) -> dict:
 
     total = cfg.collector.total_frames
     remaining = total - counters["frames"]
-    latest_eval: dict[str, float] = {}
     bar = tqdm.tqdm(total=total, initial=counters["frames"], disable=not cfg.logger.progress, unit="frame", dynamic_ncols=True)
     random_left = max(0, min(cfg.collector.init_random_frames - counters["frames"], remaining))
 
@@ -337,17 +466,18 @@ def run(cfg: DictConfig) -> dict:
                 t_last = time.perf_counter()  # evaluation time is not training time
             if step >= counters["next_checkpoint"]:
                 counters["next_checkpoint"] = step + cfg.checkpoint.every_frames
-                save_checkpoint(run_dir, crail, transitions, counters)
+                save_checkpoint(run_dir, crail, transitions, counters, latest_eval)
                 t_last = time.perf_counter()
             bar.update(frames)
             bar.set_postfix_str(_postfix(fps, latest_eval, modules, weights))
     bar.close()
-    if cfg.eval.episodes > 0 and (not latest_eval or counters.get("last_eval") != counters["frames"]):
+    # the final evaluation, once: a rerun of a finished run finds it done in the checkpoint's counters
+    if cfg.eval.episodes > 0 and counters.get("last_eval") != counters["frames"]:
         latest_eval = evaluate_all(crail, eval_env, cfg)
         for name, ret in latest_eval.items():
             logger.log_scalar(f"eval/{name}/return", ret, step=counters["frames"])
         counters["last_eval"] = counters["frames"]
-    save_checkpoint(run_dir, crail, transitions, counters)
+    save_checkpoint(run_dir, crail, transitions, counters, latest_eval)
     weights = _final_weights(crail, transitions)
     print_table(latest_eval, weights, modules, {n: m.num_updates for n, m in crail.modules.items()})
     idle = [n for n, m in crail.modules.items() if m.data == "sequences" and m.num_updates == 0]
@@ -401,7 +531,7 @@ def make_figures(run_dir: Path) -> list[str]:
         return []
 
 
-@hydra.main(config_path="config", config_name="config", version_base="1.3")
+@hydra.main(config_path="config", config_name="config", version_base="1.3")  # hydra.callbacks: Preflight
 def main(cfg: DictConfig) -> None:
     run(cfg)
 

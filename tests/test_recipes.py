@@ -121,11 +121,12 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_p
     state = tmp_path / "checkpoint" / "state.pt"
     state.write_bytes(b"not a checkpoint")
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
-    with pytest.raises(RuntimeError, match="cannot resume from .*checkpoint.*left as they are"):
+    with pytest.raises(RuntimeError, match=r"cannot resume from .*checkpoint/state.pt: it holds 16 bytes, \d+ were "
+                       r"written: truncated or overwritten. Nothing was changed or deleted"):
         train.run(cfg)
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
     assert state.read_bytes() == b"not a checkpoint"
-    with pytest.raises(RuntimeError, match="holds another run"):
+    with pytest.raises(ValueError, match="holds a run made with other hyperparameters"):
         train.run(config(tmp_path, "experiment=crail"))
 
 

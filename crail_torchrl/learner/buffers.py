@@ -62,7 +62,7 @@ def make_replay_buffers(
             raise ValueError(f"{name} must be >= 1, got {value!r}.")
     if sequence_sampler not in SEQUENCE_SAMPLERS:
         raise ValueError(f"Unknown sequence_sampler {sequence_sampler!r}; valid samplers: {list(SEQUENCE_SAMPLERS)}.")
-    storage = LazyTensorStorage(capacity, device=device)
+    storage = LazyTensorStorage(capacity, device="auto" if device is None else device)
     transitions = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size)
     if sequence_sampler == "slice":
         sampler = SliceSampler(slice_len=seq_len, traj_key=traj_key, strict_length=True)
