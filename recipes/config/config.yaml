@@ -26,6 +26,8 @@ agent:
                              # slice: T steps inside one trajectory (torchrl SliceSampler; none on tasks
                              # whose episodes end before T)
   exploration_scale: 0.3     # pre-tanh std of the DPG exploration density
+  fixed_exploration_scale: 0.1  # pre-tanh std of the fixed controllers' exploration density: the shipped
+                             # HalfCheetah CPG returns ~3,000-3,500 over 1,000 steps at 0.1, ~100 at 0.3 (it falls)
   lr:                        # Adam step sizes by algorithm, and by algorithm_approximator (most specific wins)
     sac: 3.0e-4
     sac2: 3.0e-4             # the modern SAC module (torchrl's SAC recipe)
@@ -91,3 +93,6 @@ hydra:
   output_subdir: hydra
   job:
     chdir: false
+  callbacks:
+    preflight:               # checks the overrides and the resume before hydra writes run_dir/hydra and train.log
+      _target_: __main__.Preflight
