@@ -401,7 +401,8 @@ def run(cfg: DictConfig) -> dict:
             # envs on the CPU; the policy, the data it stores and the updates on cfg.device
             collector = Collector(env, policy, frames_per_batch=min(cfg.collector.frames_per_batch, frames),
                                   total_frames=frames, exploration_type=ExplorationType.RANDOM,
-                                  env_device="cpu", policy_device=cfg.device, storing_device=cfg.device)
+                                  env_device="cpu", policy_device=cfg.device, storing_device=cfg.device,
+                                  trust_policy=isinstance(policy, UniformRandomPolicy))  # no parameters to place
             top = offset
             for data in collector:
                 ids = data["collector", "traj_ids"] + offset
