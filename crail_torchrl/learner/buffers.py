@@ -6,11 +6,34 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 
 from crail_torchrl.learner.window_sampler import EpisodeWindowSampler
+from crail_torchrl.utils import check_finite
 
-__all__ = ["SEQUENCE_SAMPLERS", "make_replay_buffers", "sample_sequences"]
+__all__ = ["CheckedReplayBuffer", "SEQUENCE_SAMPLERS", "make_replay_buffers", "sample_sequences"]
 
 
 SEQUENCE_SAMPLERS = ("slice", "window")
+
+
+class CheckedReplayBuffer(TensorDictReplayBuffer):
+    """A ``TensorDictReplayBuffer`` that refuses non-finite data where it enters.
+
+    ``add`` and ``extend`` check every floating-point entry of the data
+    (observations, actions, rewards, log-probabilities) before writing it and
+    raise :class:`~crail_torchrl.utils.NonFiniteInputError` naming the entry;
+    nothing is stored then. One device synchronisation per call, outside any
+    update step, so the losses trained from this buffer need not check again.
+    """
+
+    def _check(self, data) -> None:
+        check_finite(dict(data.items(True, True)), f"{type(self).__name__}.extend")
+
+    def add(self, data):
+        self._check(data)
+        return super().add(data)
+
+    def extend(self, data, *args, **kwargs):
+        self._check(data)
+        return super().extend(data, *args, **kwargs)
 
 
 def make_replay_buffers(
@@ -23,7 +46,8 @@ def make_replay_buffers(
     sequence_sampler: str = "slice",
     device: torch.device | str | None = None,
 ) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
-    """Two ``TensorDictReplayBuffer`` s over one ``LazyTensorStorage``.
+    """Two :class:`CheckedReplayBuffer` s (``TensorDictReplayBuffer`` s that refuse NaN and inf) over one
+    ``LazyTensorStorage``.
 
     Extend either one (they share the storage); sample transitions for SAC
     and DPG from the first and ``num_sequences`` sequences of ``seq_len``
@@ -63,12 +87,12 @@ def make_replay_buffers(
     if sequence_sampler not in SEQUENCE_SAMPLERS:
         raise ValueError(f"Unknown sequence_sampler {sequence_sampler!r}; valid samplers: {list(SEQUENCE_SAMPLERS)}.")
     storage = LazyTensorStorage(capacity, device="auto" if device is None else device)
-    transitions = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size)
+    transitions = CheckedReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size)
     if sequence_sampler == "slice":
         sampler = SliceSampler(slice_len=seq_len, traj_key=traj_key, strict_length=True)
     else:
         sampler = EpisodeWindowSampler(seq_len, traj_key=traj_key)
-    sequences = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=num_sequences * seq_len)
+    sequences = CheckedReplayBuffer(storage=storage, sampler=sampler, batch_size=num_sequences * seq_len)
     return transitions, sequences
 
 

@@ -12,7 +12,7 @@ from torchrl.envs.transforms import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from crail_torchrl.modules.densities import squashed_normal_log_prob, squashed_normal_sample
-from crail_torchrl.utils import check_coef
+from crail_torchrl.utils import check_coef, check_finite
 
 __all__ = ["MODES", "MixtureActor"]
 
@@ -26,6 +26,12 @@ def _action_spec(actor) -> Bounded:
     if spec is None:
         raise ValueError(f"{type(actor).__name__} declares no action spec; every mixture component needs one.")
     return spec
+
+
+def _describe(spec) -> str:
+    low, high = getattr(getattr(spec, "space", None), "low", None), getattr(getattr(spec, "space", None), "high", None)
+    bounds = "" if low is None else f" in [{low.min().item()}, {high.max().item()}]"
+    return f"{type(spec).__name__}(shape={tuple(spec.shape)}{bounds}, dtype={spec.dtype}, device={spec.device})"
 
 
 class MixtureActor(TensorDictModuleBase):
@@ -50,6 +56,13 @@ class MixtureActor(TensorDictModuleBase):
 
     Stateful components (fixed controllers with an internal state, such as
     the CPG) advance their state at every step, selected or not.
+
+    **Checks.** Components whose action specs differ in any way (class, shape,
+    bounds, dtype, device) are a ``ValueError`` at construction. ``forward``
+    raises :class:`~crail_torchrl.utils.NonFiniteInputError` naming the input
+    (``"observation"``, say) when it holds a NaN or an inf, before anything is
+    sampled (``mixture.check_inputs = False`` turns this off; it is skipped
+    inside ``torch.compile``).
 
     Args:
         actors (sequence): M >= 1 actors with ``dist_params(td) -> (loc, scale)``
@@ -106,15 +119,10 @@ class MixtureActor(TensorDictModuleBase):
             raise ValueError(f"names must be {len(actors)} distinct strings, got {names}.")
         specs = [_action_spec(a) for a in actors]
         for name, spec in zip(names[1:], specs[1:]):
-            if (
-                spec.shape != specs[0].shape
-                or not torch.equal(spec.space.low, specs[0].space.low)
-                or not torch.equal(spec.space.high, specs[0].space.high)
-            ):
+            if spec != specs[0]:  # class, shape, bounds, dtype and device: every component acts in one space
                 raise ValueError(
-                    f"action specs disagree: {names[0]!r} has shape {tuple(specs[0].shape)} in "
-                    f"[{specs[0].space.low.min().item()}, {specs[0].space.high.max().item()}], {name!r} has shape "
-                    f"{tuple(spec.shape)} in [{spec.space.low.min().item()}, {spec.space.high.max().item()}]."
+                    f"action specs disagree: every component of a mixture must act in the same space, but "
+                    f"{names[0]!r} has {_describe(specs[0])} and {name!r} has {_describe(spec)}."
                 )
         # beta lives in a one-element list that as_stepwise() views share
         self.__dict__["_beta"] = [check_coef("beta", beta)]
@@ -124,6 +132,7 @@ class MixtureActor(TensorDictModuleBase):
         self.__dict__["values"] = values
         self.names = names
         self.mode = mode
+        self.check_inputs = True  # forward checks that its inputs are finite (one device sync a call)
         self.spec = Composite(action=specs[0])  # a Collector reads the policy's spec as a Composite
         self.value_key = value_key
         self.component_key = component_key
@@ -194,6 +203,8 @@ class MixtureActor(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.check_inputs and not torch.compiler.is_compiling():  # a NaN state: named here, not in Categorical
+            check_finite({k: tensordict.get(k, None) for k in self.in_keys}, type(self).__name__)
         explore = exploration_type() == ExplorationType.RANDOM
         log_alpha = self.log_weights(tensordict)  # [*B, M]
         if explore:

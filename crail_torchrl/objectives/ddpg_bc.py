@@ -11,6 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 
 from crail_torchrl.objectives.bc import BehaviourCloningMixin
+from crail_torchrl.objectives.inputs import CheckedInputs
 from crail_torchrl.objectives.one_step import OneStepTarget
 from crail_torchrl.objectives.calls import BoundNetworks, call, check_loss_function, distance, read
 from crail_torchrl.objectives.state_value import LossStateValue
@@ -18,7 +19,7 @@ from crail_torchrl.objectives.state_value import LossStateValue
 __all__ = ["DDPGBCLoss"]
 
 
-class DDPGBCLoss(BoundNetworks, OneStepTarget, BehaviourCloningMixin, LossModule):
+class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMixin, LossModule):
     r"""Deterministic policy gradient plus the paper's behaviour-cloning term; every term computed here.
 
     - ``loss_value`` (Alg. 5 line 2): ``(Q(x,u) - (r + gamma (1 - terminated) Q(x', pi(x'); theta_bar)))^2``
@@ -47,8 +48,11 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, BehaviourCloningMixin, LossModule
         delay_value (bool): a target Q network. Defaults to ``True``.
         gamma (float): the discount, also set by ``make_value_estimator(gamma=...)``. Defaults to 0.99.
         bc_coef (float): eta >= 0. Defaults to 0.
+            A registered buffer, schedulable in torchrl's way (``_schedulable_buffers``):
+            ``loss.bc_coef = 0.05`` writes it in place, and ``state_dict`` saves it.
         behaviour_policy (TensorDictModuleBase, optional): where BC targets
             are sampled; without it they are read from ``tensor_keys.bc_action``.
+            Assignable later: ``loss.behaviour_policy = mixture`` (or ``make_mixture``).
         bc_num_samples (int): behaviour actions per state. Defaults to 1.
 
     Examples:
@@ -167,7 +171,12 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, BehaviourCloningMixin, LossModule
         return call(self.value_network, params, inputs).squeeze(-1)
 
     # ------------------------------------------------------------ the loss
+    def required_keys(self) -> list:
+        keys, obs = self.tensor_keys, self._obs_keys()
+        return [*obs, keys.action, ("next", keys.reward), ("next", keys.terminated), *(("next", k) for k in obs)]
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self.check_batch(tensordict)  # every key present (named if not), every value finite
         keys, owner = self.tensor_keys, type(self).__name__
         obs = self._obs_keys()
         x = {k: read(tensordict, k, owner) for k in obs}

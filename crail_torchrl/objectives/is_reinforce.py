@@ -8,11 +8,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
+from torchrl.objectives import LossModule, ValueEstimators
 
 from crail_torchrl.objectives.bc import BehaviourCloningMixin, actor_log_density_and_params
 from crail_torchrl.utils import check_coef
 from crail_torchrl.objectives.calls import BoundNetworks, call, read
+from crail_torchrl.objectives.inputs import CheckedInputs
 from crail_torchrl.objectives.state_value import LossStateValue
 
 __all__ = ["ISReinforceLoss", "WEIGHTINGS", "BASELINES"]
@@ -24,7 +25,7 @@ BASELINES = ("mean", "value", "none")
 VALUE_LOSSES = ("target", "weighted")
 
 
-class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
+class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossModule):
     r"""Off-policy REINFORCE on sequences ``h`` of length T, with a BC term.
 
     For a batch of K sequences ``[K, T]`` with stored behaviour log-densities
@@ -132,7 +133,10 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
             targets. Defaults to ``None``: on for the per-decision
             weightings, off for the sequence weightings (Eq. 7 as printed).
         bc_coef (float): eta >= 0. Defaults to 0.
+            A registered buffer, schedulable in torchrl's way (``_schedulable_buffers``):
+            ``loss.bc_coef = 0.05`` writes it in place, and ``state_dict`` saves it.
         behaviour_policy (TensorDictModuleBase, optional): where BC targets are sampled.
+            Assignable later: ``loss.behaviour_policy = mixture`` (or ``make_mixture``).
         bc_num_samples (int): behaviour actions per state. Defaults to 1.
 
     Examples:
@@ -241,8 +245,42 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
         self.value_loss = value_loss
         self._init_bc(bc_coef, behaviour_policy, bc_num_samples)
 
+    # the returns of Eq. 3-4 are Monte Carlo (TD(1)) returns, importance-weighted, computed by the loss itself
+    default_value_estimator = ValueEstimators.TD1
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
+
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
+        """Sets the discount; the estimator itself is the loss's own (``ValueEstimators.TD1`` only).
+
+        The loss computes importance-weighted Monte Carlo returns over each
+        sequence (Eq. 3-4; bootstrapped with V_i after the last step when
+        ``bootstrap=True``), which is TD(1) with the ratios pi_i / pi_bar. A
+        torchrl estimator (TD(0), TD(lambda), GAE, V-trace) would compute
+        returns without these ratios, so it does not apply; ``weighting=``
+        chooses how the ratios weight the returns instead.
+
+        Raises:
+            NotImplementedError: for any other ``value_type``, saying why.
+            TypeError: for a keyword other than ``gamma``.
+            ValueError: for a ``gamma`` outside [0, 1].
+        """
+        value_type = value_type or self.default_value_estimator
+        if value_type != ValueEstimators.TD1:
+            raise NotImplementedError(
+                f"ISReinforceLoss computes its own importance-weighted Monte Carlo returns (Eq. 3-4, TD(1) with the "
+                f"ratios pi_i / pi_bar); value_type={value_type} would ignore those ratios and is not supported "
+                f"(valid: [ValueEstimators.TD1]). Choose the weighting with weighting= (valid: {list(WEIGHTINGS)})."
+            )
+        unknown = set(hyperparams) - {"gamma"}
+        if unknown:
+            raise TypeError(f"ISReinforceLoss.make_value_estimator got unknown arguments {sorted(unknown)}; valid: ['gamma'].")
+        if "gamma" in hyperparams:
+            if not 0 <= hyperparams["gamma"] <= 1:
+                raise ValueError(f"gamma must be in [0, 1], got {hyperparams['gamma']!r}.")
+            self.gamma = float(hyperparams["gamma"])
+        return self
 
     # ------------------------------------------------------------------ weights
     def _weights(self, log_rho: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -293,11 +331,25 @@ class ISReinforceLoss(BoundNetworks, BehaviourCloningMixin, LossModule):
         return w.sum(0).pow(2) / w.pow(2).sum(0).clamp_min(torch.finfo(w.dtype).tiny) / n
 
     # ------------------------------------------------------------------ loss
+    def required_keys(self) -> list:
+        keys, value_in = self.tensor_keys, list(self.value_network.in_keys)
+        state = list(dict.fromkeys([*self.actor_network.in_keys, *value_in]))
+        following = [("next", k) for k in value_in] if self.bootstrap else []
+        return [*state, keys.action, keys.behaviour_log_prob, ("next", keys.reward), ("next", keys.done), *following]
+
+    def missing_key_hint(self, key) -> str | None:
+        if self.bootstrap and isinstance(key, tuple) and key[0] == "next" and key[1:] != (self.tensor_keys.reward,) \
+                and key[1:] != (self.tensor_keys.done,):
+            return ("bootstrap=True reads V_i at the last next state; pass bootstrap=False to fit V to the "
+                    "Monte Carlo return alone.")
+        return None
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if tensordict.ndim != 2:
             raise ValueError(
                 f"ISReinforceLoss takes batches of sequences [B, T], got batch_size={tuple(tensordict.batch_size)}."
             )
+        self.check_batch(tensordict)  # every key present (named if not), every value finite
         keys = self.tensor_keys
         B, T = tensordict.shape
         owner = type(self).__name__

@@ -12,6 +12,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 
 from crail_torchrl.objectives.bc import BehaviourCloningMixin
+from crail_torchrl.objectives.inputs import CheckedInputs
 from crail_torchrl.objectives.one_step import OneStepTarget
 from crail_torchrl.objectives.calls import BoundNetworks, call, call_ensemble, check_loss_function, distance, read, tanh_normal_rsample
 from crail_torchrl.objectives.state_value import LossStateValue
@@ -22,7 +23,7 @@ __all__ = ["MIXING_VALUES", "SACBCLoss"]
 MIXING_VALUES = ("soft", "no_entropy")
 
 
-class SACBCLoss(BoundNetworks, OneStepTarget, BehaviourCloningMixin, LossModule):
+class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMixin, LossModule):
     r"""Soft actor-critic plus the paper's behaviour-cloning term; every term computed here.
 
     - ``loss_qvalue`` (Eq. 13): ``Q_j(x,u)`` against ``r + gamma (1 - terminated) V(x'; psi_bar)``
@@ -69,9 +70,12 @@ class SACBCLoss(BoundNetworks, OneStepTarget, BehaviourCloningMixin, LossModule)
             ``H`` the running mean of the policy's entropy at replay states).
             Defaults to ``"soft"``.
         bc_coef (float): eta >= 0 (Eq. 17). Defaults to 0.
+            A registered buffer, schedulable in torchrl's way (``_schedulable_buffers``):
+            ``loss.bc_coef = 0.05`` writes it in place, and ``state_dict`` saves it.
         behaviour_policy (TensorDictModuleBase, optional): the module the BC
             targets are sampled from, e.g. a ``MixtureActor``. Without it the
             targets are read from ``tensor_keys.bc_action`` in the batch.
+            Assignable later: ``loss.behaviour_policy = mixture`` (or ``make_mixture``).
         bc_num_samples (int): behaviour actions per state. Defaults to 1.
 
     Examples:
@@ -251,7 +255,14 @@ class SACBCLoss(BoundNetworks, OneStepTarget, BehaviourCloningMixin, LossModule)
         return call_ensemble(self.qvalue_network, params, inputs, batched_inputs).squeeze(-1)
 
     # ------------------------------------------------------------ the loss
+    def required_keys(self) -> list:
+        keys, actor_in, q_obs = self.tensor_keys, self.actor_network.in_keys, self._obs_keys(self.qvalue_network)
+        state = list(dict.fromkeys([*actor_in, *q_obs, *(self.value_network.in_keys if self.version == 1 else ())]))
+        following = self.value_network.in_keys if self.version == 1 else dict.fromkeys([*actor_in, *q_obs])
+        return [*state, keys.action, ("next", keys.reward), ("next", keys.terminated), *(("next", k) for k in following)]
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self.check_batch(tensordict)  # every key present (named if not), every value finite
         keys, owner = self.tensor_keys, type(self).__name__
         actor_in = self.actor_network.in_keys
         q_obs_keys = self._obs_keys(self.qvalue_network)
