@@ -1,12 +1,14 @@
 """The CRAIL learner: modules, their mixture, and the update of all of them from one buffer."""
-from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, make_replay_buffers, sample_sequences
+from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, CheckedReplayBuffer, make_replay_buffers, sample_sequences
 from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, grad_clips, parse_module, step_size, step_sizes
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
 from crail_torchrl.learner.window_sampler import EpisodeWindowSampler
+from crail_torchrl.learner.wiring import make_mixture
 
 __all__ = [
     "ALGORITHMS",
     "CRAIL",
+    "CheckedReplayBuffer",
     "DEFAULT_LR",
     "EpisodeWindowSampler",
     "LearningModule",
@@ -14,6 +16,7 @@ __all__ = [
     "PAPER_MODULES",
     "SEQUENCE_SAMPLERS",
     "grad_clips",
+    "make_mixture",
     "make_replay_buffers",
     "parse_module",
     "sample_sequences",

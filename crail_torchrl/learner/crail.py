@@ -240,6 +240,7 @@ class CRAIL:
                     actor, make_critic(preset, "V", obs_dim), gamma=gamma, bc_coef=bc_coef, **reinforce_kwargs
                 )
             loss.to(device)  # before the optimiser: Adam's state follows its parameters' device
+            loss.check_inputs = False  # the replay buffer checks every frame it stores (make_replay_buffers)
             updater = None
             if algorithm in ("sac", "sac2", "dpg"):
                 loss.make_value_estimator(gamma=gamma)
@@ -258,6 +259,7 @@ class CRAIL:
                 policy, make_critic(fixed_value_preset, "V", obs_dim), gamma=gamma, bc_coef=0.0, **reinforce_kwargs
             ).to(device)
             policy.to(device)  # a controller's own buffers (the CPG's amplitudes, phases)
+            loss.check_inputs = False  # the replay buffer checks every frame it stores
             learning.append(
                 LearningModule(
                     name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=lrs["fixed"], fused=True), None,
@@ -294,7 +296,7 @@ class CRAIL:
     # ------------------------------------------------------------------ training
     @property
     def bc_coef(self) -> float:
-        return next((m.loss.bc_coef for m in self.modules.values() if m.algorithm != "fixed"), 0.0)
+        return next((m.loss.bc_coef.item() for m in self.modules.values() if m.algorithm != "fixed"), 0.0)
 
     @bc_coef.setter
     def bc_coef(self, value: float) -> None:
@@ -381,7 +383,7 @@ class CRAIL:
             return self.add_bc_targets([batch], [data])[0]
         out, todo = list(batch), []
         for i, (b, kind) in enumerate(zip(batch, data)):
-            users = [m for m in self.modules.values() if m.data == kind and m.algorithm != "fixed" and m.loss.bc_coef > 0]
+            users = [m for m in self.modules.values() if m.data == kind and m.algorithm != "fixed" and m.loss.bc_active]
             if b is not None and users:
                 todo.append((i, users[0].loss.tensor_keys, users[0].loss.behaviour_policy))
         if not todo:

@@ -33,6 +33,10 @@ from crail_torchrl.utils import check_coef
 __all__ = ["BehaviourCloningMixin", "actor_log_density", "actor_log_density_and_params", "check_coef"]
 
 
+def _refresh_bc_active(loss, incompatible_keys) -> None:
+    loss.__dict__["_bc_active"] = loss.bc_coef.item() > 0  # bc_coef was restored in place
+
+
 def actor_log_density(actor, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
     """``log pi(u|x)`` of ``actor`` at ``action``.
 
@@ -65,25 +69,40 @@ class BehaviourCloningMixin:
     and ``bc_log_prob`` in its ``_AcceptedKeys``.
     """
 
+    # torchrl's convention: ``loss.bc_coef = 0.05`` writes into the registered buffer in place
+    # (device and dtype kept), so a schedule can change it during training and checkpoints save it
+    _schedulable_buffers = frozenset({"bc_coef"})
+
     def _init_bc(self, bc_coef: float, behaviour_policy: TensorDictModuleBase | None, bc_num_samples: int) -> None:
-        self.bc_coef = bc_coef
+        self.register_buffer("bc_coef", torch.tensor(check_coef("bc_coef", bc_coef)))
+        self.__dict__["_bc_active"] = self.bc_coef.item() > 0
+        self.register_load_state_dict_post_hook(_refresh_bc_active)
         if int(bc_num_samples) < 1:
             raise ValueError(f"bc_num_samples must be an integer >= 1, got {bc_num_samples!r}.")
         self.bc_num_samples = int(bc_num_samples)
         self.set_behaviour_policy(behaviour_policy)
 
-    @property
-    def bc_coef(self) -> float:
-        """eta in Eq. 6 and Eq. 17, >= 0."""
-        return self._bc_coef
+    def __setattr__(self, name, value) -> None:
+        if name == "behaviour_policy":  # a module assigned here must not become a submodule of the loss
+            self.set_behaviour_policy(value)
+            return
+        if name == "bc_coef" and "bc_coef" in self.__dict__.get("_buffers", {}):
+            value = check_coef("bc_coef", value.item() if torch.is_tensor(value) else value)
+            self.__dict__["_bc_active"] = value > 0
+        super().__setattr__(name, value)
 
-    @bc_coef.setter
-    def bc_coef(self, value: float) -> None:
-        self._bc_coef = check_coef("bc_coef", value)
+    @property
+    def bc_active(self) -> bool:
+        """Whether ``bc_coef`` > 0: the BC term is computed (a Python bool, read without a device sync)."""
+        return self.__dict__.get("_bc_active", False)
 
     @property
     def behaviour_policy(self):
-        """The module the BC targets are sampled from (``None``: read them from the batch)."""
+        """The module the BC targets are sampled from (``None``: read them from the batch).
+
+        Assign it (``loss.behaviour_policy = mixture``) or pass it to the constructor; see
+        :meth:`set_behaviour_policy`.
+        """
         return self.__dict__.get("_behaviour_policy")
 
     def set_behaviour_policy(self, module: TensorDictModuleBase | None) -> None:
@@ -91,7 +110,15 @@ class BehaviourCloningMixin:
 
         It is kept out of the ``nn.Module`` registry: it holds the other
         modules' parameters, which this loss must neither own nor train.
+
+        Raises:
+            TypeError: if ``module`` is neither ``None`` nor a TensorDict module (with ``in_keys``).
         """
+        if module is not None and not (callable(module) and hasattr(module, "in_keys")):
+            raise TypeError(
+                f"{type(self).__name__}.behaviour_policy must be a TensorDict module (with in_keys) that writes "
+                f"'action' and 'action_log_prob', or None; got {type(module).__name__}."
+            )
         self.__dict__["_behaviour_policy"] = module
 
     def _bc_targets(self, states: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -110,8 +137,9 @@ class BehaviourCloningMixin:
                 td = policy(td)
             return td.get("action"), td.get("action_log_prob", None)
         raise KeyError(
-            f"bc_coef={self.bc_coef} > 0 needs BC targets: give the loss a behaviour_policy, "
-            f"or put behaviour actions under {keys.bc_action!r} in the batch."
+            f"{type(self).__name__}: bc_coef={self.bc_coef.item()} > 0 needs BC targets: set loss.behaviour_policy = "
+            f"<a mixture or demonstrator> (or make_mixture(...)), or put behaviour actions under {keys.bc_action!r} "
+            f"in the batch."
         )
 
     def bc_term(self, states: TensorDictBase, actor, actor_params, dist_params=None) -> dict[str, torch.Tensor]:
@@ -158,6 +186,6 @@ class BehaviourCloningMixin:
 
     def bc_outputs(self, states: TensorDictBase, dist_params=None, device=None) -> dict[str, torch.Tensor]:
         """:meth:`bc_term` of the loss's own actor, or ``{"loss_bc": 0}`` when ``bc_coef == 0``."""
-        if self.bc_coef > 0:
+        if self.bc_active:
             return self.bc_term(states, self.actor_network, self.actor_network_params, dist_params)
         return {"loss_bc": torch.zeros((), device=device)}

@@ -1,0 +1,126 @@
+"""The public API without traps: assignable behaviour policy, one wiring helper, value estimators,
+a schedulable bc_coef that checkpoints keep."""
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.objectives import ValueEstimators
+
+from crail_torchrl.learner import CRAIL, make_mixture
+from crail_torchrl.modules import MixtureActor, make_actor, make_critic
+from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
+
+OBS, ACT = 5, 3
+SPEC = Bounded(-1.0, 1.0, (ACT,))
+
+
+def losses(bc_coef=0.1):
+    return {
+        "sac": SACBCLoss(make_actor("RBF", "stochastic", OBS, SPEC), make_critic("RBF", "Q", OBS, ACT),
+                         make_critic("RBF", "V", OBS), bc_coef=bc_coef),
+        "dpg": DDPGBCLoss(make_actor("RBF", "deterministic", OBS, SPEC), make_critic("RBF", "Q", OBS, ACT), bc_coef=bc_coef),
+        "reinforce": ISReinforceLoss(make_actor("RBF", "stochastic", OBS, SPEC), make_critic("RBF", "V", OBS), bc_coef=bc_coef),
+    }
+
+
+def batch_for(name):
+    if name != "reinforce":
+        return transitions()
+    td = transitions().reshape(2, 8)
+    td["action_log_prob"] = torch.randn(2, 8)
+    return td
+
+
+def transitions(n=16):
+    return TensorDict({
+        "observation": torch.randn(n, OBS), "action": torch.rand(n, ACT) * 1.8 - 0.9,
+        ("next", "observation"): torch.randn(n, OBS), ("next", "reward"): torch.randn(n, 1),
+        ("next", "done"): torch.zeros(n, 1, dtype=torch.bool), ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+    }, [n])
+
+
+def test_behaviour_policy_is_an_assignable_property_and_never_a_submodule():
+    ls = losses()
+    sac, other = ls["sac"], ls["reinforce"]
+    mixture = MixtureActor([other.actor_network], [other.state_value_network()])
+    n_params = len(list(sac.parameters()))
+    with pytest.raises(KeyError, match=r"SACBCLoss: bc_coef=0.1.* > 0 needs BC targets: set loss.behaviour_policy"):
+        sac(transitions())
+    sac.behaviour_policy = mixture
+    assert sac.behaviour_policy is mixture
+    assert len(list(sac.parameters())) == n_params and "behaviour_policy" not in dict(sac.named_children())
+    assert torch.isfinite(sac(transitions())["loss_bc"])
+    sac.behaviour_policy = None
+    assert sac.behaviour_policy is None
+    with pytest.raises(TypeError, match="behaviour_policy must be a TensorDict module"):
+        sac.behaviour_policy = "mixture"
+
+
+@pytest.mark.parametrize("order", ["losses_first", "loss_after_the_mixture"])
+def test_make_mixture_wires_both_ways_in_either_order(order):
+    ls = losses()
+    late = ls.pop("reinforce") if order == "loss_after_the_mixture" else None
+    mixture = make_mixture(ls, beta=0.05)
+    assert mixture.names == list(ls) and mixture.beta == 0.05
+    assert all(loss.behaviour_policy is mixture for loss in ls.values())
+    if late is not None:  # a loss built after the mixture takes it as its behaviour policy
+        late = ISReinforceLoss(make_actor("RBF", "stochastic", OBS, SPEC), make_critic("RBF", "V", OBS), bc_coef=0.1,
+                               behaviour_policy=mixture.as_stepwise())
+        assert late.behaviour_policy is mixture
+    # V_i come from the losses' own (trained) parameters: a change of the loss shows in the weights
+    td = TensorDict({"observation": torch.randn(4, OBS)}, [4])
+    before = mixture.state_values(td)
+    with torch.no_grad():
+        for p in ls["sac"].value_network_params.values(True, True):
+            p.add_(1.0)
+    assert not torch.allclose(before[..., 0], mixture.state_values(td)[..., 0])
+    for name, loss in ls.items():
+        assert torch.isfinite(loss(batch_for(name))["loss_bc"])
+    others = losses()
+    episodic = make_mixture(others, mode="episodic")  # the BC target is pi_bar at each state: its stepwise view
+    assert episodic.mode == "episodic"
+    assert all(loss.behaviour_policy.mode == "stepwise" and loss.behaviour_policy is not episodic for loss in others.values())
+    with pytest.raises(TypeError, match="loss 'x' .* has no actor_network"):
+        make_mixture({"x": torch.nn.Linear(2, 2)})
+
+
+def test_reinforce_make_value_estimator_sets_gamma_or_says_why_not():
+    loss = losses()["reinforce"]
+    assert loss.make_value_estimator(gamma=0.9) is loss and loss.gamma == 0.9
+    assert loss.make_value_estimator(ValueEstimators.TD1, gamma=0.95).gamma == 0.95
+    for other in (ValueEstimators.TD0, ValueEstimators.TDLambda, ValueEstimators.GAE):
+        with pytest.raises(NotImplementedError, match=r"importance-weighted Monte Carlo returns .*valid: \[ValueEstimators.TD1\]"):
+            loss.make_value_estimator(other)
+    with pytest.raises(TypeError, match=r"unknown arguments \['lmbda'\]"):
+        loss.make_value_estimator(lmbda=0.9)
+    with pytest.raises(ValueError, match="gamma must be in"):
+        loss.make_value_estimator(gamma=2.0)
+
+
+@pytest.mark.parametrize("name", ["sac", "dpg", "reinforce"])
+def test_bc_coef_is_a_schedulable_buffer_saved_with_the_state(name):
+    loss = losses()[name]
+    assert "bc_coef" in dict(loss.named_buffers()) and "bc_coef" in type(loss)._schedulable_buffers
+    buffer = loss.bc_coef
+    loss.bc_coef = 0.25  # torchrl's convention: in place, device and dtype kept
+    assert loss.bc_coef is buffer and loss.bc_coef.item() == 0.25 and loss.bc_active
+    loss.bc_coef = 0
+    assert not loss.bc_active and loss(batch_for(name))["loss_bc"] == 0  # no behaviour policy needed at 0
+    with pytest.raises(ValueError, match="bc_coef must be a finite number >= 0, got -1"):
+        loss.bc_coef = -1.0
+    loss.bc_coef = 0.5
+    state = loss.state_dict()
+    assert state["bc_coef"].item() == 0.5
+    fresh = losses(bc_coef=0.0)[name]
+    assert not fresh.bc_active
+    fresh.load_state_dict(state)
+    assert fresh.bc_coef.item() == 0.5 and fresh.bc_active
+
+
+def test_the_learner_checkpoint_restores_a_scheduled_bc_coef():
+    crail = CRAIL.build(["sac-rbf", "reinforce-rbf"], OBS, SPEC, bc_coef=0.1)
+    crail.bc_coef = 0.02  # a schedule lowered eta during training
+    fresh = CRAIL.build(["sac-rbf", "reinforce-rbf"], OBS, SPEC, bc_coef=0.1)
+    fresh.load_state_dict(crail.state_dict())
+    assert fresh.bc_coef == pytest.approx(0.02)
+    assert all(m.loss.bc_coef.item() == pytest.approx(0.02) for m in fresh.modules.values())
