@@ -175,6 +175,16 @@ class Run:
                 names.append(name)
         return names
 
+    def baselines(self) -> dict[str, float]:
+        """``baselines.json`` (the recipe's zero-action and random returns), or nothing."""
+        path = self.run_dir / "baselines.json"
+        try:
+            data = json.loads(path.read_text()) if path.is_file() else {}
+        except (OSError, json.JSONDecodeError):
+            warn(f"cannot read {path}; no baselines drawn for this run")
+            return {}
+        return {str(k): float(v) for k, v in data.items() if isinstance(v, (int, float))}
+
     def mass_change_frame(self) -> float | None:
         steps, _ = read_scalar_csv(self.scalars / "train" / "mass_scale.csv")
         return float(steps[0]) if len(steps) else None
@@ -452,6 +462,16 @@ def _mark_mass_change(ax, runs: list[Run]) -> None:
         ax.axvline(frame, color="grey", ls=":", lw=1, label="body mass changed" if i == 0 else None)
 
 
+def _mark_baselines(ax, runs: list[Run]) -> None:
+    """Horizontal lines at the baselines' returns, averaged over the runs that have them."""
+    found: dict[str, list[float]] = {}
+    for run in runs:
+        for name, value in run.baselines().items():
+            found.setdefault(name, []).append(value)
+    for (name, values), ls in zip(sorted(found.items()), (":", "-.", "--")):
+        ax.axhline(float(np.mean(values)), color="black", ls=ls, lw=1, alpha=0.7, label=f"{name} ({np.mean(values):.0f})")
+
+
 def _finish(ax, ylabel: str, title: str) -> None:
     ax.set_xlabel(X_LABEL)
     ax.set_ylabel(ylabel)
@@ -495,6 +515,7 @@ def draw_learning_curves(ax, groups: dict[tuple[str, str], list[Run]], task_id: 
         drawn = True
     if drawn:
         _mark_mass_change(ax, all_runs)
+        _mark_baselines(ax, all_runs)
         _finish(ax, return_label(all_runs, eval_episodes), f"{task_id}\n({_band_note(band)})")
     return drawn
 
@@ -545,6 +566,7 @@ def plot_modules(runs: list[Run], out_dir: Path, palette: Palette | None = None,
         warn(f"{label} on {task_id}: no eval returns; no modules figure")
         return None
     _mark_mass_change(ax, runs)
+    _mark_baselines(ax, runs)
     note = _band_note(band) if seeds > 1 else "1 seed"
     _finish(ax, return_label(runs, eval_episodes), f"{label} on {task_id}: each module acting alone\n({note})")
     return _save(fig, Path(out_dir) / f"modules_{safe_name(label)}_{safe_name(task_id)}.png", dpi)

@@ -41,7 +41,7 @@ from crail_torchrl.learner.checkpoint import (
     recover_checkpoint,
 )
 from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_folder
-from crail_torchrl.modules import UniformRandomPolicy
+from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg
 
 EXPERIMENTS = ("crail", "clis", "clis_original", "single", "mass_change", "cpg", "sac2_rbf")
@@ -257,6 +257,16 @@ def evaluate(policy, env, episodes: int, max_steps: int, exploration: Exploratio
             td = env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=True)
             returns.append(td["next", "reward"].sum().item())
     return sum(returns) / max(len(returns), 1)
+
+
+def evaluate_baselines(env, cfg: DictConfig) -> dict[str, float]:
+    """What doing nothing and acting at random score on the evaluation env: the zero action
+    (greedy), and uniform random actions, over ``eval.episodes`` episodes (at least 3)."""
+    spec = env.full_action_spec["action"]
+    zero = FixedPolicy(lambda obs: torch.zeros(*obs.shape[:-1], spec.shape[-1], dtype=obs.dtype), spec)
+    n, steps = max(cfg.eval.episodes, 3), cfg.eval.max_episode_steps
+    return {"zero action": evaluate(zero, env, n, steps),
+            "uniform random": evaluate(UniformRandomPolicy(spec), env, n, steps, ExplorationType.RANDOM)}
 
 
 def evaluate_all(crail: CRAIL, env, cfg: DictConfig) -> dict[str, float]:
@@ -481,6 +491,11 @@ def run(cfg: DictConfig) -> dict:
     save_checkpoint(run_dir, crail, transitions, counters, latest_eval)
     weights = _final_weights(crail, transitions)
     print_table(latest_eval, weights, modules, {n: m.num_updates for n, m in crail.modules.items()})
+    baselines = {}
+    if cfg.eval.episodes > 0:  # beside the table and in the figures (not in the logs: a rerun recomputes them)
+        baselines = evaluate_baselines(eval_env, cfg)
+        (run_dir / "baselines.json").write_text(json.dumps(baselines, indent=1))
+        print("baselines: " + ", ".join(f"{k} {v:.1f}" for k, v in baselines.items()))
     idle = [n for n, m in crail.modules.items() if m.data == "sequences" and m.num_updates == 0]
     if idle and counters["updates"] > 0:
         warnings.warn(
@@ -492,7 +507,8 @@ def run(cfg: DictConfig) -> dict:
             stacklevel=2,
         )
     figures = make_figures(run_dir)
-    return {"eval": latest_eval, "weights": weights, "frames": counters["frames"], "figures": figures}
+    return {"eval": latest_eval, "weights": weights, "frames": counters["frames"], "figures": figures,
+            "baselines": baselines}
 
 
 def _postfix(fps, latest_eval, modules, weights) -> str:

@@ -174,3 +174,14 @@ def test_empty_scalars_folder_is_explained(plot, tmp_path):
                                                   "modules": ["sac_nn"]}))
     with pytest.raises(SystemExit, match=r"no scalars to plot.*fresh_run"):
         plot.main([str(run_dir), "--out", str(tmp_path / "out")])
+
+
+def test_baselines_are_drawn_at_their_mean_over_seeds(plot, runs, monkeypatch):
+    (runs / "crail_s0" / "baselines.json").write_text(json.dumps({"zero action": -1.0, "uniform random": -300.0}))
+    (runs / "crail_s1" / "baselines.json").write_text(json.dumps({"zero action": 3.0, "uniform random": -200.0}))
+    lines = []
+    monkeypatch.setattr(plot.plt.Axes, "axhline", lambda ax, y, **kw: lines.append((kw["label"], y)))
+    crail = [r for r in plot.find_runs([runs]) if r.label == "crail"]
+    (runs / "figures").mkdir()
+    plot.plot_modules(crail, runs / "figures")
+    assert sorted(lines) == [("uniform random (-250)", -250.0), ("zero action (1)", 1.0)]

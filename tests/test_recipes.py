@@ -1,6 +1,7 @@
 """The recipe end to end, with tiny budgets, on both backends."""
 import importlib.util
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -207,3 +208,27 @@ def test_recipe_step_sizes_are_the_library_defaults(tmp_path):
 
     cfg = config(tmp_path)
     assert {k.replace("_", "-"): v for k, v in cfg.agent.lr.items()} == DEFAULT_LR
+
+
+def test_baselines_zero_action_by_hand():
+    # the zero action's return is the sum of the env's rewards under u = 0, episode by episode
+    from omegaconf import OmegaConf
+    from torchrl.envs.utils import step_mdp
+
+    from crail_torchrl.envs import make_env
+
+    cfg = OmegaConf.create({"eval": {"episodes": 3, "max_episode_steps": 40}})
+    got = train.evaluate_baselines(make_env("halfcheetah", seed=7, max_episode_steps=40), cfg)
+    env = make_env("halfcheetah", seed=7, max_episode_steps=40)
+    zero = torch.zeros(env.full_action_spec["action"].shape)
+    by_hand = []
+    for _ in range(3):
+        td = env.reset()
+        total = 0.0
+        for _ in range(40):
+            td = env.step(td.set("action", zero))
+            total += td["next", "reward"].item()
+            td = step_mdp(td)
+        by_hand.append(total)
+    assert got["zero action"] == pytest.approx(sum(by_hand) / 3, rel=1e-5)
+    assert math.isfinite(got["uniform random"]) and got["uniform random"] != got["zero action"]
