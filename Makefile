@@ -4,6 +4,8 @@
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_VERSION ?= 2.13.0
+# the README's main job: CRAIL with three REINFORCE learners and the shipped CPG (section 4.3)
+MAIN_JOB ?= experiment=cpg eval.episodes=2
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(TORCH_VERSION)
 
@@ -22,7 +24,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 train: $(STAMP)
-	$(PY) recipes/train.py
+	$(PY) recipes/train.py $(MAIN_JOB)
 
 clean:
 	rm -rf $(VENV) *.egg-info

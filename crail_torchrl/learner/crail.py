@@ -25,7 +25,7 @@ _LEARNING = tuple(a for a in ALGORITHMS if a != "fixed")
 # algorithm-approximator: a zero-initialised RBF readout moves by about lr per
 # update, so it needs a larger step than a network (docs/approximators.md).
 DEFAULT_LR = {
-    "sac": 3e-4, "sac2": 3e-4, "dpg": 1e-3, "reinforce": 1e-4, "fixed": 1e-3,
+    "sac": 3e-4, "sac2": 3e-4, "dpg": 1e-3, "reinforce": 1e-4, "fixed": 3e-3,
     **{f"{algorithm}-rbf": lr for algorithm, lr in RBF_LR.items()},
 }
 # the modern SAC module: torchrl's SAC recipe (two Q networks, squared TD error)

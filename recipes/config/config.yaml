@@ -33,7 +33,7 @@ agent:
     sac2: 3.0e-4             # the modern SAC module (torchrl's SAC recipe)
     dpg: 1.0e-3
     reinforce: 1.0e-4
-    fixed: 1.0e-3            # the V of fixed controllers
+    fixed: 3.0e-3            # the V of fixed controllers (returns of hundreds: docs/learner.md)
     sac_rbf: 1.0e-2          # RBF readouts start at 0 and move by ~lr per update (docs/approximators.md)
     sac2_rbf: 1.0e-2
     dpg_rbf: 1.0e-3
