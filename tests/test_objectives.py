@@ -591,3 +591,26 @@ def test_one_step_value_estimator_only(cls):
         loss.make_value_estimator(ValueEstimators.TDLambda)
     with pytest.raises(ValueError, match="gamma must be in"):
         loss.make_value_estimator(gamma=1.5)
+
+
+def test_no_entropy_mixing_value_leaves_out_the_entropy_bonus():
+    # V_mix = V_soft - alpha * H / (1 - gamma), H the running mean entropy at replay states
+    # (the first batch's, then H <- H + 0.01 (H_new - H))
+    actor = make_actor("RBF", "stochastic", OBS, SPEC)
+    loss = SACBCLoss(actor, make_critic("RBF", "Q", OBS, ACT), make_critic("RBF", "V", OBS), mixing_value="no_entropy")
+    loss.make_value_estimator(gamma=0.9)
+    soft = SACBCLoss(actor, make_critic("RBF", "Q", OBS, ACT), make_critic("RBF", "V", OBS))
+    for l in (loss, soft):
+        with torch.no_grad():
+            for p in l.value_network_params.values(True, True):
+                p.fill_(0.7)
+    data = transitions()
+    torch.testing.assert_close(loss.state_value(data), torch.full((N, 1), 0.7))  # nothing before an update
+    h1 = loss(data)["entropy"].item()
+    alpha = loss.alpha.item()
+    torch.testing.assert_close(loss.state_value(data), torch.full((N, 1), 0.7 - alpha * h1 / 0.1))
+    h2 = loss(transitions(seed=3))["entropy"].item()
+    h = h1 + 0.01 * (h2 - h1)
+    torch.testing.assert_close(loss.state_value(data), torch.full((N, 1), 0.7 - alpha * h / 0.1))
+    soft(data)
+    torch.testing.assert_close(soft.state_value(data), torch.full((N, 1), 0.7))  # the paper's soft V keeps it
