@@ -176,6 +176,27 @@ def compare(reference: dict, got: dict) -> list[str]:
     return problems
 
 
+def buffer_sizes(run_dir: Path, fills: tuple[int, ...]) -> dict[int, int]:
+    """Bytes of ``buffer.pt`` for the recipe's frame layout at each fill, in a storage of capacity 1e6
+    (the recipe's default): the reference run's frames, repeated."""
+    import tempfile
+
+    import torch
+
+    from crail_torchrl.learner import make_replay_buffers
+    from crail_torchrl.learner.checkpoint import buffer_state, load_checkpoint_files, save_checkpoint
+
+    data = load_checkpoint_files(run_dir / "checkpoint", ("buffer.pt",))["buffer.pt"]["data"]
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in fills:
+            transitions, _ = make_replay_buffers(1_000_000, 16, 1, 2)
+            reps = -(-n // data.numel())
+            transitions.extend(torch.cat([data] * reps)[:n])
+            out[n] = save_checkpoint(Path(tmp) / f"c{n}", {"buffer.pt": buffer_state(transitions)})["buffer.pt"]
+    return out
+
+
 def trial(out: Path, name: str, overrides: list[str], reference: dict, kill_at=None, kill_after=None, max_reruns=3) -> dict:
     run_dir = out / name
     code, _ = run_child(run_dir, overrides, kill_at=kill_at, kill_after=kill_after)
@@ -197,7 +218,7 @@ def trial(out: Path, name: str, overrides: list[str], reference: dict, kill_at=N
         says = first.startswith(f"resuming {run_dir} from frame ") and " checkpoint " in first
         if resumable and not says:
             problems.append(f"the resumed run's first line does not say where it resumes: {first!r}")
-    return {"name": name, "kill_at": kill_at, "kill_after": kill_after, "killed": killed, "resumed": killed or reruns > 0,
+    return {"name": name, "kill_at": kill_at, "kill_after": kill_after, "killed": killed, "from_checkpoint": resumable,
             "first_line": first, "problems": problems}
 
 
@@ -233,14 +254,14 @@ def main(argv=None) -> int:
     counts = json.loads(counts_file.read_text())
     print(f"reference run: {reference_time:.1f} s, events {counts}, {reference['stored']} frames stored, "
           f"buffer.pt {reference['buffer_bytes']} bytes")
-    events = [(e, n) for e in EVENTS for n in range(1, counts.get(e, 0) + 1)]
     trials = []
     for i in range(args.points):
         if i % 4 == 3:  # one in four: a wall-clock kill, anywhere in the run (start-up included)
             kill_after = round(rng.uniform(1.0, reference_time), 2)
             result = trial(args.out, f"t{i:02d}_time{kill_after}", TINY, reference, kill_after=kill_after)
-        else:
-            event, n = rng.choice(events)
+        else:  # an event kind first (each equally likely), then one of its occurrences in the run
+            event = rng.choice([e for e in EVENTS if counts.get(e)])
+            n = rng.randint(1, counts[event])
             result = trial(args.out, f"t{i:02d}_{event}{n}", TINY, reference, kill_at=f"{event}:{n}")
         trials.append(result)
         status = "ok" if not result["problems"] else "FAIL: " + "; ".join(result["problems"])
@@ -251,11 +272,14 @@ def main(argv=None) -> int:
     trials.append(result)
     print(f"{'finished_rerun':<24} {'ok' if not result['problems'] else 'FAIL: ' + '; '.join(result['problems'])}")
     failed = [t for t in trials if t["problems"]]
-    per_1k = 1000 * reference["buffer_bytes"] / max(reference["stored"], 1)
+    sizes = buffer_sizes(args.out / "reference", (1_000, 10_000))
     summary = {
         "kill_points": args.points, "killed": sum(t["killed"] for t in trials), "runs_resumed": len(trials),
+        "resumed_from_a_checkpoint": sum(t["from_checkpoint"] for t in trials),
+        "kills_by_kind": dict(Counter(t["name"].split("_")[1].rstrip("0123456789.") for t in trials[:-1])),
         "failed": len(failed), "frames_stored": reference["stored"], "checkpoint_bytes": reference["checkpoint_bytes"],
-        "buffer_bytes": reference["buffer_bytes"], "buffer_bytes_per_1k_frames": round(per_1k),
+        "buffer_bytes": reference["buffer_bytes"], "buffer_bytes_at_capacity_1e6": sizes,
+        "buffer_bytes_per_1k_frames": round((sizes[10_000] - sizes[1_000]) / 9),
         "seconds": round(time.perf_counter() - t0, 1),
     }
     print(json.dumps(summary))

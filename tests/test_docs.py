@@ -1,0 +1,104 @@
+"""The docs run as written: every Python block of docs/*.md, every shell command of README.md and
+docs/*.md (recipe overrides composed and checked, script flags known to the script), every --help.
+(README.md's Python blocks: tests/test_readme.py.)"""
+import importlib.util
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = sorted((ROOT / "docs").glob("*.md"))
+PAGES = [ROOT / "README.md", *DOCS]
+SCRIPTS = sorted(p for folder in ("recipes", "bench") for p in (ROOT / folder).glob("*.py")
+                 if 'if __name__ == "__main__"' in p.read_text())
+COMMAND = re.compile(r"((?:\.venv/bin/)?python (?:recipes|bench)/[\w./-]+\.py[^`\n]*)")
+
+
+def python_blocks(page: Path) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", page.read_text(), re.S)
+
+
+def shell_commands(page: Path) -> list[str]:
+    """Commands in fenced or indented blocks and in inline code; trailing comments dropped."""
+    out = []
+    for line in page.read_text().splitlines():
+        for match in COMMAND.findall(line):
+            command = match.split("  #")[0].split(" # ")[0].strip().rstrip("`")
+            out.append(command)
+    return out
+
+
+def make_targets(page: Path) -> list[str]:
+    return re.findall(r"^make (\w+)", "\n".join(re.findall(r"```bash\n(.*?)```", page.read_text(), re.S)), re.M)
+
+
+def _load_train():
+    spec = importlib.util.spec_from_file_location("crail_train_docs", ROOT / "recipes" / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+train = _load_train()
+_help_cache: dict[tuple[str, ...], str] = {}
+
+
+def script_help(*args: str) -> str:
+    if args not in _help_cache:
+        out = subprocess.run([sys.executable, *args, "--help"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+        assert out.returncode == 0, f"{' '.join(args)} --help failed:\n{out.stderr[-2000:]}"
+        _help_cache[args] = out.stdout
+    return _help_cache[args]
+
+
+@pytest.mark.parametrize("page", [p for p in DOCS if python_blocks(p)], ids=lambda p: p.name)
+def test_python_blocks_run(page, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # whatever a block writes stays out of the repo
+    namespace = {}
+    for code in python_blocks(page):
+        exec(compile(code, str(page), "exec"), namespace)
+
+
+ALL_COMMANDS = sorted({(page.name, c) for page in PAGES for c in shell_commands(page)})
+
+
+def test_the_docs_hold_commands():
+    names = {c.split()[1] for _, c in ALL_COMMANDS}
+    assert {"recipes/train.py", "recipes/plot.py"} <= names and len(ALL_COMMANDS) > 20
+
+
+@pytest.mark.parametrize("page,command", ALL_COMMANDS, ids=[f"{p}:{c[:60]}" for p, c in ALL_COMMANDS])
+def test_shell_commands_compose(page, command, tmp_path):
+    words = shlex.split(command.replace("<", "'<").replace(">", ">'"))[1:]
+    script, args = words[0], words[1:]
+    if script == "recipes/train.py":  # hydra: the config composes with these overrides and passes every check
+        with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+            cfg = compose("config", overrides=[*args, f"run_dir={tmp_path / 'run'}"])
+        train.preflight(cfg)
+        return
+    help_args = (script,)
+    text = script_help(script)
+    subcommands = re.search(r"\{([\w,-]+)\}", text)
+    if subcommands and args and args[0] in subcommands.group(1).split(","):
+        help_args = (script, args[0])
+        text = script_help(*help_args)
+    unknown = [a.split("=")[0] for a in args if a.startswith("--") and a.split("=")[0] not in text]
+    assert not unknown, f"{command}: {unknown} are not options of {' '.join(help_args)}"
+
+
+@pytest.mark.parametrize("page", [p for p in PAGES if make_targets(p)], ids=lambda p: p.name)
+def test_make_targets_exist(page):
+    makefile = (ROOT / "Makefile").read_text()
+    for target in make_targets(page):
+        assert re.search(rf"^{target}:", makefile, re.M), f"make {target} is not a Makefile target"
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_script_has_a_working_help(script):
+    text = script_help(str(script.relative_to(ROOT)))
+    assert text.strip()
