@@ -90,7 +90,7 @@ def test_deterministic_acting_takes_the_most_probable_component():
 
 def test_action_specs_that_disagree_are_an_error():
     other = make_actor("NN", "stochastic", OBS, Bounded(-1.0, 1.0, (ACT + 1,)))
-    with pytest.raises(ValueError, match="action specs disagree.*'b' has shape \\(3,\\)"):
+    with pytest.raises(ValueError, match="action specs disagree.*'b' has BoundedContinuous\\(shape=\\(3,\\)"):
         MixtureActor([make_actor("NN", "stochastic", OBS, SPEC), other], [constant_value(0), constant_value(0)], names=["a", "b"])
     with pytest.raises(ValueError, match="at least one component"):
         MixtureActor([], [])
