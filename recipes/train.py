@@ -126,20 +126,28 @@ def _flat(tree, prefix: str = "") -> dict:
     return {prefix[:-1]: tree}
 
 
+ABSENT = "<absent>"
+
+
 def config_changes(saved: dict, cfg: DictConfig) -> tuple[dict, dict]:
-    """``(refused, allowed)``: dotted key -> (saved value, asked value) for every key that differs."""
+    """``(refused, allowed)``: dotted key -> (saved value, asked value) for every key that differs.
+
+    Allowed: the ``RESUMABLE_KEYS``, and keys that only one side has (``<absent>`` on the
+    other): a newer or older version of the recipe's config added or removed them."""
     old, new = _flat(saved), _flat(OmegaConf.to_container(cfg, resolve=True))
-    missing = "<absent>"
-    diff = {k: (old.get(k, missing), new.get(k, missing)) for k in sorted(set(old) | set(new)) if old.get(k, missing) != new.get(k, missing)}
-    return {k: v for k, v in diff.items() if not resumable(k)}, {k: v for k, v in diff.items() if resumable(k)}
+    diff = {k: (old.get(k, ABSENT), new.get(k, ABSENT)) for k in sorted(set(old) | set(new))
+            if old.get(k, ABSENT) != new.get(k, ABSENT)}
+    ok = {k for k, (a, b) in diff.items() if resumable(k) or ABSENT in (a, b)}
+    return {k: v for k, v in diff.items() if k not in ok}, {k: v for k, v in diff.items() if k in ok}
 
 
 def check_resume(cfg: DictConfig) -> dict:
     """Refuses to resume a run folder with other hyperparameters; returns the allowed changes.
 
     The folder's ``config.yaml`` is the configuration the run started with. Only the
-    ``RESUMABLE_KEYS`` may differ (docs/recipes.md); any other difference is a ``ValueError``
-    that lists every differing key as ``saved -> asked``.
+    ``RESUMABLE_KEYS`` may differ, and keys that another version of the config added or
+    removed (docs/recipes.md); any other difference is a ``ValueError`` that lists every
+    differing key as ``saved -> asked``.
     """
     path = Path(cfg.run_dir) / "config.yaml"
     if not path.exists():

@@ -124,3 +124,11 @@ def test_the_learner_checkpoint_restores_a_scheduled_bc_coef():
     fresh.load_state_dict(crail.state_dict())
     assert fresh.bc_coef == pytest.approx(0.02)
     assert all(m.loss.bc_coef.item() == pytest.approx(0.02) for m in fresh.modules.values())
+
+
+def test_a_state_dict_from_before_bc_coef_was_saved_still_loads():
+    loss = losses(bc_coef=0.3)["sac"]
+    state = {k: v for k, v in loss.state_dict().items() if k != "bc_coef"}
+    fresh = losses(bc_coef=0.1)["sac"]
+    fresh.load_state_dict(state)  # strict: bc_coef keeps the value it was built with
+    assert fresh.bc_coef.item() == pytest.approx(0.1) and fresh.bc_active

@@ -212,3 +212,16 @@ def test_rerunning_a_finished_run_logs_nothing_twice(tmp_path, reference):
     train.run(config(run_dir))
     assert faults.compare(reference, faults.snapshot(run_dir)) == []
     assert json.loads((run_dir / "checkpoint" / "manifest.json").read_text())["info"] == {"frames": 60, "stored": 60}
+
+
+def test_keys_another_config_version_added_or_removed_are_allowed_and_printed(tmp_path, capsys):
+    train.run(config(tmp_path, "collector.total_frames=20"))
+    saved = tmp_path / "config.yaml"
+    text = saved.read_text()
+    assert "  mixing_value: soft\n" in text
+    saved.write_text(text.replace("  mixing_value: soft\n", "  retired_key: 1\n"))  # an older recipe's config
+    capsys.readouterr()
+    train.run(config(tmp_path, "collector.total_frames=20"))
+    out = capsys.readouterr().out
+    assert "  resumed with agent.mixing_value: '<absent>' -> 'soft'" in out
+    assert "  resumed with agent.retired_key: 1 -> '<absent>'" in out

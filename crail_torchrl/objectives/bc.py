@@ -37,6 +37,11 @@ def _refresh_bc_active(loss, incompatible_keys) -> None:
     loss.__dict__["_bc_active"] = loss.bc_coef.item() > 0  # bc_coef was restored in place
 
 
+def _keep_bc_coef_if_absent(loss, state_dict, prefix, *args) -> None:
+    """A state dict saved when ``bc_coef`` was a plain attribute (not saved): keep the current value."""
+    state_dict.setdefault(prefix + "bc_coef", loss.bc_coef.detach().clone())
+
+
 def actor_log_density(actor, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
     """``log pi(u|x)`` of ``actor`` at ``action``.
 
@@ -77,6 +82,7 @@ class BehaviourCloningMixin:
         self.register_buffer("bc_coef", torch.tensor(check_coef("bc_coef", bc_coef)))
         self.__dict__["_bc_active"] = self.bc_coef.item() > 0
         self.register_load_state_dict_post_hook(_refresh_bc_active)
+        self.register_load_state_dict_pre_hook(_keep_bc_coef_if_absent)
         if int(bc_num_samples) < 1:
             raise ValueError(f"bc_num_samples must be an integer >= 1, got {bc_num_samples!r}.")
         self.bc_num_samples = int(bc_num_samples)
