@@ -1,0 +1,70 @@
+experiment:
+  name: cpg
+  modules:
+  - reinforce-base
+  - reinforce-wide
+  - reinforce-deep
+  fixed:
+  - cpg
+  mode: episodic
+  bc_coef: 0.1
+  weighting: per_decision_self_normalized
+  value_loss: weighted
+seed: 1
+run_dir: runs/cpg_halfcheetah_gymnasium_s1
+env:
+  task: halfcheetah
+  backend: gymnasium
+  max_episode_steps: null
+agent:
+  beta: 0.05
+  bc_coef: 0.1
+  gamma: 0.99
+  tau: 0.005
+  seq_len: 300
+  num_sequences: 4
+  sequence_sampler: window
+  exploration_scale: 0.3
+  fixed_exploration_scale: 0.1
+  lr:
+    sac: 0.0003
+    sac2: 0.0003
+    dpg: 0.001
+    reinforce: 0.0001
+    fixed: 0.003
+    sac_rbf: 0.01
+    sac2_rbf: 0.01
+    dpg_rbf: 0.001
+    reinforce_rbf: 0.001
+  rbf_fit_frames: 1000
+  num_qvalue_nets: 1
+  mixing_value: soft
+  weighting: per_decision_self_normalized
+  value_loss: target
+  truncation: 10.0
+  max_grad_norm:
+    reinforce: 10.0
+collector:
+  total_frames: 6000
+  frames_per_batch: 50
+  updates_per_frame: 1.0
+  init_random_frames: 0
+buffer:
+  capacity: 1000000
+  batch_size: 256
+eval:
+  every_frames: 2000
+  episodes: 2
+  max_episode_steps: 1000
+checkpoint:
+  every_frames: 2000
+logger:
+  backend: csv
+  progress: false
+mass_change:
+  frame: null
+  body: torso
+  scale: 3.0
+threads: 1
+device: cpu
+compile: false
