@@ -231,7 +231,8 @@ def main(argv=None) -> int:
     c.add_argument("overrides", nargs="*")
     parser.add_argument("--points", type=int, default=20, help="kill points to try (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the kill points")
-    parser.add_argument("--out", type=Path, default=Path("runs/fault_injection"), help="where the run folders go")
+    parser.add_argument("--out", type=Path, default=Path("runs/fault_injection"),
+                        help="where the run folders go (emptied first; refused if another program's folder)")
     parser.add_argument("--report", type=Path, default=None, help="write the trials and the figures as JSON here")
     args = parser.parse_args(argv)
     if args.command == "child":
@@ -241,8 +242,12 @@ def main(argv=None) -> int:
     import shutil
 
     rng = random.Random(args.seed)
-    shutil.rmtree(args.out, ignore_errors=True)
+    marker = args.out / ".fault_injection"
+    if args.out.exists() and any(args.out.iterdir()) and not marker.exists():
+        parser.error(f"--out {args.out} is a folder this script did not make; it would be emptied. Choose another.")
+    shutil.rmtree(args.out, ignore_errors=True)  # the previous check's run folders
     args.out.mkdir(parents=True)
+    marker.touch()
     t0 = time.perf_counter()
     counts_file = args.out / "counts.json"
     code, text = run_child(args.out / "reference", TINY, count_to=str(counts_file))
