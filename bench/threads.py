@@ -4,7 +4,8 @@ Measures, interleaved in one process so that machine noise hits every
 setting alike, the median over ``--rounds`` rounds of:
 
 - the float32 matmul rate at the paper's layer sizes (256 x 400 @ 400 x 300);
-- one update of the paper's NN x SAC module (``update_module``, batch 256);
+- one update of the paper's NN x SAC module (``update_module``, batch 256),
+  with its BC targets drawn from the six-module mixture;
 - one update of all six modules of the paper's mixture (``CRAIL.update``,
   K = 4 sequences of T = 300 steps, batch 256), on replay data collected
   from HalfCheetah-v5 by the mixture itself;
@@ -71,7 +72,7 @@ def main() -> None:
     a, b = torch.randn(256, 400), torch.randn(400, 300)
     measures = {
         "matmul 256x400x300 (GFLOP/s)": (lambda: a @ b, lambda s: 2 * 256 * 400 * 300 / s / 1e9),
-        "NN x SAC update (ms)": (lambda: crail.update_module("sac_nn", crail.add_bc_targets(transitions.sample(), "transitions")),
+        "NN x SAC update, with BC (ms)": (lambda: crail.update_module("sac_nn", crail.add_bc_targets(transitions.sample(), "transitions")),
                                  lambda s: s * 1e3),
         "six-module update (ms)": (lambda: crail.update(transitions.sample(), sample_sequences(sequences)), lambda s: s * 1e3),
         "collector step (ms)": (lambda: next(step_collector), lambda s: s * 1e3 / 10),
