@@ -82,7 +82,8 @@ mass_change:                 # section 4.2: scale one body's mass at a frame
   body: torso
   scale: 3.0
 
-threads: 1                   # torch intra-op threads
+threads: 1                   # torch intra-op threads: 1 for runs side by side, one per core; all the cores for one
+                             # run alone (2 threads: updates 1.4x faster, env steps unchanged; docs/results.md, section 5)
 device: cpu                  # networks, replay storage and updates: cpu | cuda | cuda:<index> (envs stay on the CPU)
 compile: false               # torch.compile every module's loss and the BC sampling (a few minutes
                              # of compilation first, then ~1.4x faster updates: docs/results.md)
