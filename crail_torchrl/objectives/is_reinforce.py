@@ -14,6 +14,7 @@ from crail_torchrl.objectives.bc import BehaviourCloningMixin, actor_log_density
 from crail_torchrl.utils import check_coef
 from crail_torchrl.objectives.calls import BoundNetworks, call, read
 from crail_torchrl.objectives.inputs import CheckedInputs
+from crail_torchrl.objectives.one_step import set_gamma
 from crail_torchrl.objectives.state_value import LossStateValue
 
 __all__ = ["ISReinforceLoss", "WEIGHTINGS", "BASELINES"]
@@ -273,13 +274,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
                 f"ratios pi_i / pi_bar); value_type={value_type} would ignore those ratios and is not supported "
                 f"(valid: [ValueEstimators.TD1]). Choose the weighting with weighting= (valid: {list(WEIGHTINGS)})."
             )
-        unknown = set(hyperparams) - {"gamma"}
-        if unknown:
-            raise TypeError(f"ISReinforceLoss.make_value_estimator got unknown arguments {sorted(unknown)}; valid: ['gamma'].")
-        if "gamma" in hyperparams:
-            if not 0 <= hyperparams["gamma"] <= 1:
-                raise ValueError(f"gamma must be in [0, 1], got {hyperparams['gamma']!r}.")
-            self.gamma = float(hyperparams["gamma"])
+        set_gamma(self, hyperparams)
         return self
 
     # ------------------------------------------------------------------ weights

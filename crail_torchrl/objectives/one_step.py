@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from torchrl.objectives import ValueEstimators
 
-__all__ = ["OneStepTarget"]
+__all__ = ["OneStepTarget", "set_gamma"]
 
 
 class OneStepTarget:
@@ -35,11 +35,16 @@ class OneStepTarget:
                 f"(valid: [ValueEstimators.TD0]). It trains on independent transitions, where multi-step "
                 f"estimators do not apply."
             )
-        unknown = set(hyperparams) - {"gamma"}
-        if unknown:
-            raise TypeError(f"{name}.make_value_estimator got unknown arguments {sorted(unknown)}; valid: ['gamma'].")
-        if "gamma" in hyperparams:
-            if not 0 <= hyperparams["gamma"] <= 1:
-                raise ValueError(f"gamma must be in [0, 1], got {hyperparams['gamma']!r}.")
-            self.gamma = float(hyperparams["gamma"])
+        set_gamma(self, hyperparams)
         return self
+
+
+def set_gamma(loss, hyperparams: dict) -> None:
+    """``make_value_estimator``'s keywords: ``gamma`` in [0, 1] sets ``loss.gamma``; any other is an error."""
+    unknown = set(hyperparams) - {"gamma"}
+    if unknown:
+        raise TypeError(f"{type(loss).__name__}.make_value_estimator got unknown arguments {sorted(unknown)}; valid: ['gamma'].")
+    if "gamma" in hyperparams:
+        if not 0 <= hyperparams["gamma"] <= 1:
+            raise ValueError(f"gamma must be in [0, 1], got {hyperparams['gamma']!r}.")
+        loss.gamma = float(hyperparams["gamma"])
