@@ -25,24 +25,29 @@ import time
 import warnings
 from pathlib import Path
 
-import hydra
-import torch
-import tqdm
-from hydra.experimental.callback import Callback
-from omegaconf import DictConfig, OmegaConf, open_dict, read_write
-from torchrl.collectors import Collector
-from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.record.loggers import get_logger
+# a sweep on hydra's Ray launcher (docs/scale.md) sends no usage statistics
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
-from crail_torchrl.envs import make_env, resolve_task, scale_body_mass
-from crail_torchrl.learner import SEQUENCE_SAMPLERS, CRAIL, make_replay_buffers, parse_module, sample_sequences
-from crail_torchrl.learner.checkpoint import (
+import hydra  # noqa: E402
+import torch  # noqa: E402
+import tqdm  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from hydra.experimental.callback import Callback  # noqa: E402
+from hydra.types import RunMode  # noqa: E402
+from omegaconf import DictConfig, OmegaConf, open_dict, read_write  # noqa: E402
+from torchrl.collectors import Collector  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+from torchrl.record.loggers import get_logger  # noqa: E402
+
+from crail_torchrl.envs import make_env, resolve_task, scale_body_mass  # noqa: E402
+from crail_torchrl.learner import SEQUENCE_SAMPLERS, CRAIL, make_replay_buffers, parse_module, sample_sequences  # noqa: E402
+from crail_torchrl.learner.checkpoint import (  # noqa: E402
     CheckpointError, buffer_state, checkpoint_info, find_checkpoint, load_buffer_state, load_checkpoint_files,
     recover_checkpoint,
 )
-from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_folder
-from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy
-from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg
+from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_folder  # noqa: E402
+from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy  # noqa: E402
+from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg  # noqa: E402
 
 EXPERIMENTS = ("crail", "clis", "clis_original", "single", "mass_change", "cpg", "sac2_rbf")
 FIXED_CONTROLLERS = ("cpg",)
@@ -191,13 +196,72 @@ class Preflight(Callback):
     """
 
     def on_run_start(self, config: DictConfig, **kwargs) -> None:
-        job = copy.deepcopy(config)
-        with read_write(job), open_dict(job):
-            del job["hydra"]
         try:
-            preflight(job)
+            preflight(_without_hydra(config))
         except ValueError as err:
             raise SystemExit(f"{type(err).__name__}: {err}") from None
+
+    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        """Before a sweep writes anything: the overrides every run shares, and one folder per run.
+        Each run's own values and resume are checked again when it starts (:func:`run`)."""
+        try:
+            job = _without_hydra(config)
+            validate(job)
+            check_experiment_overrides(job)
+            check_sweep_folders(config)
+        except ValueError as err:
+            raise SystemExit(f"{type(err).__name__}: {err}") from None
+
+
+def _without_hydra(config: DictConfig) -> DictConfig:
+    job = copy.deepcopy(config)
+    with read_write(job), open_dict(job):
+        del job["hydra"]
+    return job
+
+
+def check_sweep_folders(config: DictConfig) -> None:
+    """A multirun puts every run in ``hydra.sweep.dir/hydra.sweep.subdir``, its ``run_dir``: two runs of a
+    grid that would share a folder, or a ``run_dir=`` override, are an error naming the runs."""
+    from hydra import compose
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    given = list(config.hydra.overrides.task)
+    parsed = OverridesParser.create().parse_overrides(given)
+    if any(o.key_or_group == "run_dir" for o in parsed):
+        raise ValueError(
+            "run_dir= is set per run in a multirun: each run goes to hydra.sweep.dir/hydra.sweep.subdir "
+            f"({config.hydra.sweep.dir}/{OmegaConf.to_container(config.hydra.sweep, resolve=False)['subdir']}); "
+            "choose the sweep's folder with hydra.sweep.dir= instead."
+        )
+    if not str(config.hydra.sweeper.get("_target_", "")).endswith("BasicSweeper"):
+        return  # another sweeper draws its own runs
+    swept = {o.key_or_group for o in parsed if o.is_sweep_override()}
+    folders: dict[str, list[str]] = {}
+    for batch in BasicSweeper.split_arguments(parsed, None):
+        for job in batch:
+            cfg = compose(config_name=config.hydra.job.config_name, overrides=list(job), return_hydra_config=True)
+            folders.setdefault(str(cfg.hydra.sweep.subdir), []).append(
+                " ".join(o for o in job if o.split("=")[0].lstrip("+~") in swept))
+    shared = {folder: jobs for folder, jobs in folders.items() if len(jobs) > 1}
+    if shared:
+        folder, jobs = next(iter(shared.items()))
+        raise ValueError(
+            f"runs {jobs} of this sweep would share the folder {folder!r} (hydra.sweep.subdir names experiment, "
+            "task, backend and seed). Add the swept key to the folder name, e.g. "
+            "hydra.sweep.subdir='${experiment.name}_beta${agent.beta}_s${seed}'."
+        )
+
+
+def job_run_dir() -> str:
+    """In a multirun, the folder hydra gives this run (``hydra.sweep.dir/hydra.sweep.subdir``), relative to
+    the working directory when it is below it."""
+    out = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        return str(out.relative_to(Path.cwd()))
+    except ValueError:
+        return str(out)
 
 
 def make_fixed_controllers(cfg: DictConfig, env) -> dict:
@@ -558,6 +622,9 @@ def make_figures(run_dir: Path) -> list[str]:
 
 @hydra.main(config_path="config", config_name="config", version_base="1.3")  # hydra.callbacks: Preflight
 def main(cfg: DictConfig) -> None:
+    if HydraConfig.get().mode == RunMode.MULTIRUN:  # each run of a sweep in its own folder, resumed on rerun
+        with open_dict(cfg):
+            cfg.run_dir = job_run_dir()
     run(cfg)
 
 

@@ -55,6 +55,8 @@ agent:
 
 collector:
   total_frames: 6000         # environment steps in all
+  num_envs: 1                # envs stepped side by side into the one buffer (1: a single env, as the paper)
+  parallel: true             # with num_envs > 1: torchrl ParallelEnv (one process per env) | false: SerialEnv
   frames_per_batch: 50       # steps collected between update phases
   updates_per_frame: 1.0     # gradient updates of every module per collected step (Alg. 1: one per step)
   init_random_frames: 0      # uniform random actions first, and no updates until then (torchrl's
@@ -91,9 +93,12 @@ compile: false               # torch.compile every module's loss and the BC samp
 hydra:
   run:
     dir: ${run_dir}
+  sweep:                     # -m (multirun): every run of a sweep goes to <dir>/<subdir>, its run_dir (docs/scale.md);
+    dir: runs/sweep          # a fixed folder, so rerunning the sweep resumes each run and finishes only what is missing
+    subdir: ${experiment.name}_${env.task}_${env.backend}_s${seed}
   output_subdir: hydra
   job:
     chdir: false
   callbacks:
     preflight:               # checks the overrides and the resume before hydra writes run_dir/hydra and train.log
-      _target_: __main__.Preflight
+      _target_: __main__.Preflight   # (a multirun: the shared overrides before the sweep starts, each run's at its start)
