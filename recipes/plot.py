@@ -381,8 +381,19 @@ def _pool(runs: list[Run], what: str, kind: str = "eval", **options) -> Pooled |
 
 
 # ----------------------------------------------------------------------------- summary
-def summarize(groups: dict[tuple[str, str], list[Run]], max_frames: float | None = None) -> list[dict]:
-    """One row per configuration (columns :data:`SUMMARY_COLUMNS`), on unsmoothed curves."""
+def at_columns(at=()) -> list[str]:
+    """The summary's columns for the returns at fixed frames: mean and population std over seeds.
+
+    >>> at_columns([2000, 4000.0])
+    ['return_at_2000', 'return_at_2000_std', 'return_at_4000', 'return_at_4000_std']
+    """
+    return [c for f in at for c in (f"return_at_{f:g}", f"return_at_{f:g}_std")]
+
+
+def summarize(groups: dict[tuple[str, str], list[Run]], max_frames: float | None = None, at=()) -> list[dict]:
+    """One row per configuration (columns :data:`SUMMARY_COLUMNS`, then :func:`at_columns`), on
+    unsmoothed curves. The return at a frame of ``at`` is each seed's, linearly interpolated between its
+    evaluations; empty where that frame is outside the range all seeds share."""
     rows = []
     for (label, task_id), runs in groups.items():
         curve = main_curve(runs)
@@ -398,13 +409,18 @@ def summarize(groups: dict[tuple[str, str], list[Run]], max_frames: float | None
             "final_return": f"{final.mean():.6g}", "final_return_std": f"{final.std():.6g}",
             "auc_mean_return": f"{auc_mean(pooled.frames, pooled.mean):.6g}",
         })
+        for frame in at:
+            inside = pooled.frames[0] <= frame <= pooled.frames[-1]
+            values = np.array([np.interp(frame, pooled.frames, seed) for seed in pooled.per_seed]) if inside else None
+            rows[-1][f"return_at_{frame:g}"] = "" if values is None else f"{values.mean():.6g}"
+            rows[-1][f"return_at_{frame:g}_std"] = "" if values is None else f"{values.std():.6g}"
     return rows
 
 
 def write_summary(rows: list[dict], path: str | Path) -> Path:
     path = Path(path)
     with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
+        writer = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS + [c for c in (rows[0] if rows else {}) if c not in SUMMARY_COLUMNS])
         writer.writeheader()
         writer.writerows(rows)
     return path
@@ -614,8 +630,10 @@ def plot_weights(runs: list[Run], out_dir: Path, palette: Palette | None = None,
 
 # ----------------------------------------------------------------------------- all of it
 def plot_runs(paths, out_dir, smooth: int = 1, band: str = "minmax", weights_style: str = "lines",
-              max_frames: float | None = None, eval_episodes: int | None = None, dpi: int = 120) -> list[Path]:
+              max_frames: float | None = None, eval_episodes: int | None = None, dpi: int = 120,
+              at=()) -> list[Path]:
     """Every figure and summary of the runs found in ``paths``; returns the files written.
+    ``at``: frames at which the summary also gives the return (mean and std over seeds).
 
     Raises ``FileNotFoundError`` for a path with no ``run.json``, and
     :class:`NoDataError` if no run has any eval return nor mixing weight.
@@ -657,7 +675,7 @@ def plot_runs(paths, out_dir, smooth: int = 1, band: str = "minmax", weights_sty
             continue  # a module trained alone: its curve is in the learning curves, its weight is 1
         written.append(plot_modules(runs_, out_dir, palette, eval_episodes=eval_episodes, dpi=dpi, **curve_options))
         written.append(plot_weights(runs_, out_dir, palette, style=weights_style, dpi=dpi, **curve_options))
-    rows = summarize(groups, max_frames=max_frames)
+    rows = summarize(groups, max_frames=max_frames, at=at)
     for task_id in task_ids:
         task_rows = [row for row in rows if row["task_id"] == task_id]
         if task_rows:
@@ -685,6 +703,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="ignore frames beyond this (compare configurations at one budget)")
     parser.add_argument("--eval-episodes", type=int, default=None, metavar="N",
                         help="N in the y label (default: from the runs' config.yaml eval.episodes)")
+    parser.add_argument("--at", type=float, nargs="+", default=[], metavar="FRAME",
+                        help="the summary also gives each configuration's return at these frames (mean and std "
+                             "over seeds: return_at_<FRAME>, return_at_<FRAME>_std)")
     parser.add_argument("--dpi", type=int, default=120)
     args = parser.parse_args(argv)
     if args.smooth < 1:
@@ -696,7 +717,7 @@ def main(argv=None) -> list[Path]:
     args = parse_args(argv)
     try:
         return plot_runs(args.runs, args.out, smooth=args.smooth, band=args.band, weights_style=args.weights_style,
-                         max_frames=args.max_frames, eval_episodes=args.eval_episodes, dpi=args.dpi)
+                         max_frames=args.max_frames, eval_episodes=args.eval_episodes, dpi=args.dpi, at=args.at)
     except (FileNotFoundError, ValueError) as err:  # NoDataError is a ValueError
         raise SystemExit(f"plot.py: error: {err}") from None
 

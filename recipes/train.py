@@ -17,6 +17,7 @@ the run folder's checkpoint, with every CSV log row written exactly once
 from __future__ import annotations
 
 import copy
+import functools
 import importlib.util
 import json
 import math
@@ -36,6 +37,7 @@ from hydra.experimental.callback import Callback  # noqa: E402
 from hydra.types import RunMode  # noqa: E402
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
+from torchrl.envs import ParallelEnv, SerialEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.record.loggers import get_logger  # noqa: E402
 
@@ -100,6 +102,24 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"collector.init_random_frames must be an integer >= 0, got {cfg.collector.init_random_frames!r}.")
     if not cfg.collector.updates_per_frame >= 0:
         raise ValueError(f"collector.updates_per_frame must be >= 0, got {cfg.collector.updates_per_frame!r}.")
+    num_envs = cfg.collector.get("num_envs", 1)
+    if not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"collector.num_envs must be a positive integer, got {num_envs!r}.")
+    if num_envs > 1:
+        if cfg.collector.frames_per_batch % num_envs:
+            raise ValueError(f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
+                             f"collector.num_envs={num_envs} (each env steps frames_per_batch / num_envs times a batch).")
+        if not isinstance(cfg.collector.get("parallel", True), bool):
+            raise ValueError(f"collector.parallel must be true or false, got {cfg.collector.parallel!r}.")
+        sequence_modules = [d for d in cfg.experiment.modules if parse_module(d)[0] == "reinforce"] + list(cfg.experiment.fixed)
+        if sequence_modules:
+            raise ValueError(
+                f"collector.num_envs={num_envs} interleaves the envs' steps in the one buffer, but modules "
+                f"{sequence_modules} of experiment={cfg.experiment.name} train on sequences of T consecutive steps "
+                "of one trajectory; use collector.num_envs=1, or an experiment of SAC and DPG modules only."
+            )
+        if mass_change_frame(cfg) is not None:
+            raise ValueError(f"mass_change needs collector.num_envs=1 (it scales the mass of one env), got {num_envs}.")
 
 
 def check_experiment_overrides(cfg: DictConfig) -> None:
@@ -305,11 +325,35 @@ def build(cfg: DictConfig):
     if primer is not None:
         env.append_transform(primer)
         eval_env.append_transform(primer.clone())
+    env = make_collect_env(cfg, env, steps, primer)
     transitions, sequences = make_replay_buffers(
         cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len, sequence_sampler=agent.sequence_sampler,
         device=cfg.device,
     )
     return env, eval_env, crail, transitions, sequences
+
+
+def make_collect_env(cfg: DictConfig, env, max_episode_steps, primer=None):
+    """``env`` itself, or with ``collector.num_envs`` > 1 a torchrl ``ParallelEnv`` (``SerialEnv`` with
+    ``collector.parallel=false``) of that many copies, env ``i`` seeded ``seed + 10007 * i`` (env 0 as ``env``).
+    Each copy carries its own ``primer`` (the mixture's state: the CPG's oscillators, the episodic choice)."""
+    num_envs = cfg.collector.get("num_envs", 1)
+    if num_envs == 1:
+        return env
+    env.close()
+    makers = [functools.partial(_primed_env, cfg.env.task, cfg.env.backend, cfg.seed + 10007 * i, max_episode_steps,
+                                primer) for i in range(num_envs)]
+    batched = ParallelEnv if cfg.collector.get("parallel", True) else SerialEnv
+    out = batched(num_envs, makers)
+    out.task_id = env.task_id
+    return out
+
+
+def _primed_env(task, backend, seed, max_episode_steps, primer):
+    env = make_env(task, backend, seed=seed, max_episode_steps=max_episode_steps)
+    if primer is not None:
+        env.append_transform(primer.clone())
+    return env
 
 
 def mass_change_frame(cfg: DictConfig) -> int | None:

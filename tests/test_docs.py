@@ -77,9 +77,11 @@ def test_shell_commands_compose(page, command, tmp_path):
     words = shlex.split(command.replace("<", "'<").replace(">", ">'"))[1:]
     script, args = words[0], words[1:]
     if script == "recipes/train.py":  # hydra: the config composes with these overrides and passes every check
+        if "-m" in args:  # a sweep: each of its first values, hydra's own settings composed too
+            args = [a.split(",")[0] if "=" in a and "[" not in a else a for a in args if a != "-m"]
         with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-            cfg = compose("config", overrides=[*args, f"run_dir={tmp_path / 'run'}"])
-        train.preflight(cfg)
+            cfg = compose("config", overrides=[*args, f"run_dir={tmp_path / 'run'}"], return_hydra_config=True)
+        train.preflight(train._without_hydra(cfg))
         return
     help_args = (script,)
     text = script_help(script)

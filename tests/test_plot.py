@@ -185,3 +185,13 @@ def test_baselines_are_drawn_at_their_mean_over_seeds(plot, runs, monkeypatch):
     (runs / "figures").mkdir()
     plot.plot_modules(crail, runs / "figures")
     assert sorted(lines) == [("uniform random (-250)", -250.0), ("zero action (1)", 1.0)]
+
+
+def test_summary_gives_the_return_at_fixed_frames_over_seeds(plot, runs, tmp_path):
+    out = tmp_path / "figs"
+    plot.main([str(runs), "--out", str(out), "--at", "2500", "20000"])
+    row = read_summary(out / f"summary_{TASK}.csv")["crail"]
+    # seed 0: 25, seed 1: 35 at frame 2500 -> mean 30, population std 5; 20000 is past the shared range
+    assert float(row["return_at_2500"]) == pytest.approx(30.0)
+    assert float(row["return_at_2500_std"]) == pytest.approx(5.0)
+    assert row["return_at_20000"] == "" and row["return_at_20000_std"] == ""
