@@ -614,14 +614,15 @@ def run(cfg: DictConfig) -> dict:
         print("baselines: " + ", ".join(f"{k} {v:.1f}" for k, v in baselines.items()))
     idle = [n for n, m in crail.modules.items() if m.data == "sequences" and m.num_updates == 0]
     if idle and counters["updates"] > 0:
-        warnings.warn(
-            f"modules {idle} were never updated: they train on sequences of agent.seq_len={cfg.agent.seq_len} steps "
-            f"of one trajectory, and no stored trajectory is that long yet (episodes end earlier on this task). "
-            f"Use agent.sequence_sampler=window (episodes shorter than T count, the rest masked) or a lower "
-            f"agent.seq_len; see docs/results.md.",
-            UserWarning,
-            stacklevel=2,
-        )
+        if cfg.agent.sequence_sampler == "window":
+            why = (f"the window sampler needs agent.seq_len={cfg.agent.seq_len} stored steps and the run stored "
+                   f"{len(transitions)}. Collect more frames or lower agent.seq_len.")
+        else:
+            why = (f"they train on sequences of agent.seq_len={cfg.agent.seq_len} steps of one trajectory, and no "
+                   f"stored trajectory is that long yet (episodes end earlier on this task). Use "
+                   f"agent.sequence_sampler=window (episodes shorter than T count, the rest masked) or a lower "
+                   f"agent.seq_len; see docs/results.md.")
+        warnings.warn(f"modules {idle} were never updated: {why}", UserWarning, stacklevel=2)
     figures = make_figures(run_dir)
     return {"eval": latest_eval, "weights": weights, "frames": counters["frames"], "figures": figures,
             "baselines": baselines}

@@ -232,3 +232,11 @@ def test_baselines_zero_action_by_hand():
         by_hand.append(total)
     assert got["zero action"] == pytest.approx(sum(by_hand) / 3, rel=1e-5)
     assert math.isfinite(got["uniform random"]) and got["uniform random"] != got["zero action"]
+
+
+def test_window_sampler_warning_names_the_missing_steps(tmp_path):
+    # 40 frames, T = 100: the window sampler has fewer than T stored steps, and the warning says so
+    cfg = config(tmp_path / "run", "experiment=crail", "experiment.modules=[sac-rbf,reinforce-rbf]", "agent.seq_len=100",
+                 "agent.sequence_sampler=window")
+    with pytest.warns(UserWarning, match=r"never updated: the window sampler needs agent.seq_len=100 stored steps and the run stored 40"):
+        train.run(cfg)
