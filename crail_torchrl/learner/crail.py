@@ -57,14 +57,7 @@ def step_sizes(lr: Mapping[str, float] | None = None) -> dict[str, float]:
         (0.001, 0.001)
     """
     lr = dict(lr or {})
-    algorithms = set(ALGORITHMS)
-    specific = {f"{a}-{p.lower()}" for a in algorithms for p in PRESETS}
-    unknown = set(lr) - algorithms - specific
-    if unknown:
-        raise ValueError(
-            f"Unknown keys in lr: {sorted(unknown)}; valid: an algorithm {sorted(algorithms)} "
-            f"or '<algorithm>-<approximator>' with approximator in {[p.lower() for p in PRESETS]}."
-        )
+    _check_module_keys("lr", lr)
     for key, value in lr.items():
         if not (isinstance(value, (int, float)) and value > 0):
             raise ValueError(f"lr[{key!r}] must be a number > 0, got {value!r}.")
@@ -82,14 +75,19 @@ def grad_clips(max_grad_norm: float | Mapping[str, float | None] | None) -> dict
     bounds the modules of its keys (algorithm or ``"<algorithm>-<approximator>"``) and no other."""
     if max_grad_norm is None or isinstance(max_grad_norm, (int, float)):
         return {a: _check_clip("max_grad_norm", max_grad_norm) for a in ALGORITHMS}
+    _check_module_keys("max_grad_norm", max_grad_norm)
+    return {a: None for a in ALGORITHMS} | {k: _check_clip(f"max_grad_norm[{k!r}]", v) for k, v in max_grad_norm.items()}
+
+
+def _check_module_keys(name: str, table: Mapping) -> None:
+    """The keys of a per-module table (``lr``, ``max_grad_norm``): an algorithm or ``"<algorithm>-<approximator>"``."""
     specific = {f"{a}-{p.lower()}" for a in ALGORITHMS for p in PRESETS}
-    unknown = set(max_grad_norm) - set(ALGORITHMS) - specific
+    unknown = set(table) - set(ALGORITHMS) - specific
     if unknown:
         raise ValueError(
-            f"Unknown keys in max_grad_norm: {sorted(unknown)}; valid: an algorithm {sorted(ALGORITHMS)} "
+            f"Unknown keys in {name}: {sorted(unknown)}; valid: an algorithm {sorted(ALGORITHMS)} "
             f"or '<algorithm>-<approximator>' with approximator in {[p.lower() for p in PRESETS]}."
         )
-    return {a: None for a in ALGORITHMS} | {k: _check_clip(f"max_grad_norm[{k!r}]", v) for k, v in max_grad_norm.items()}
 
 
 def _check_clip(name: str, value):
