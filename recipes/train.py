@@ -39,7 +39,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict, read_write  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.envs import ParallelEnv, SerialEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
-from torchrl.record.loggers import get_logger  # noqa: E402
+from torchrl.record.loggers import CSVLogger, get_logger  # noqa: E402
 
 from crail_torchrl.envs import make_env, resolve_task, scale_body_mass  # noqa: E402
 from crail_torchrl.learner import SEQUENCE_SAMPLERS, CRAIL, make_replay_buffers, parse_module, sample_sequences  # noqa: E402
@@ -50,6 +50,9 @@ from crail_torchrl.learner.checkpoint import (  # noqa: E402
 from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_folder  # noqa: E402
 from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy  # noqa: E402
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg  # noqa: E402
+from crail_torchrl.record import (  # noqa: E402
+    MujocoRenderer, NoGLBackendError, annotate_modules, log_video, record_episode, video_fps, write_video,
+)
 
 EXPERIMENTS = ("crail", "clis", "clis_original", "single", "mass_change", "cpg", "sac2_rbf")
 FIXED_CONTROLLERS = ("cpg",)
@@ -96,6 +99,18 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"compile must be true or false, got {cfg.compile!r}.")
     if cfg.eval.episodes < 0:
         raise ValueError(f"eval.episodes must be >= 0, got {cfg.eval.episodes!r}.")
+    for key in ("eval.video", "eval.video_modules"):
+        if not isinstance(OmegaConf.select(cfg, key), bool):
+            raise ValueError(f"{key} must be true or false, got {OmegaConf.select(cfg, key)!r}.")
+    for key in ("eval.video_width", "eval.video_height"):
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, int) or value < 2 or value % 2:
+            raise ValueError(f"{key} must be an even integer >= 2 (H.264 needs even sizes), got {value!r}.")
+    if not isinstance(cfg.eval.video_frame_skip, int) or cfg.eval.video_frame_skip < 1:
+        raise ValueError(f"eval.video_frame_skip must be a positive integer, got {cfg.eval.video_frame_skip!r}.")
+    fps = cfg.eval.video_fps
+    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0):
+        raise ValueError(f"eval.video_fps must be null (real time) or a number > 0, got {fps!r}.")
     if not isinstance(cfg.agent.rbf_fit_frames, int) or cfg.agent.rbf_fit_frames < 0:
         raise ValueError(f"agent.rbf_fit_frames must be an integer >= 0, got {cfg.agent.rbf_fit_frames!r}.")
     if not isinstance(cfg.collector.init_random_frames, int) or cfg.collector.init_random_frames < 0:
@@ -365,12 +380,17 @@ def mass_change_frame(cfg: DictConfig) -> int | None:
 
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate(policy, env, episodes: int, max_steps: int, exploration: ExplorationType = ExplorationType.DETERMINISTIC) -> float:
-    """Mean return of ``policy`` over ``episodes`` episodes (paper: 10 per module), greedy by default."""
+def evaluate(policy, env, episodes: int, max_steps: int, exploration: ExplorationType = ExplorationType.DETERMINISTIC,
+             record=None) -> float:
+    """Mean return of ``policy`` over ``episodes`` episodes (paper: 10 per module), greedy by default.
+    ``record(policy, exploration)``, if given, runs the first episode instead (rendering it) and returns its rollout."""
     returns = []
     with set_exploration_type(exploration):
-        for _ in range(episodes):
-            td = env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=True)
+        for i in range(episodes):
+            if i == 0 and record is not None:
+                td = record(policy, exploration)
+            else:
+                td = env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=True)
             returns.append(td["next", "reward"].sum().item())
     return sum(returns) / max(len(returns), 1)
 
@@ -385,15 +405,67 @@ def evaluate_baselines(env, cfg: DictConfig) -> dict[str, float]:
             "uniform random": evaluate(UniformRandomPolicy(spec), env, n, steps, ExplorationType.RANDOM)}
 
 
-def evaluate_all(crail: CRAIL, env, cfg: DictConfig) -> dict[str, float]:
+def evaluate_all(crail: CRAIL, env, cfg: DictConfig, videos: EvalVideos | None = None, step: int = 0) -> dict[str, float]:
     """Every module alone (greedy), the mixture greedy (``mixture``: the top-weighted module's
-    mean action) and the mixture stochastic (``mixture_stochastic``: pi_bar itself)."""
+    mean action) and the mixture stochastic (``mixture_stochastic``: pi_bar itself). With ``videos``,
+    the first episode of the mixture (and of every module, ``eval.video_modules``) is recorded."""
     n, steps = cfg.eval.episodes, cfg.eval.max_episode_steps
-    out = {name: evaluate(m.actor, env, n, steps) for name, m in crail.modules.items()}
-    # one module: the greedy mixture is that module, evaluated above
-    out["mixture"] = next(iter(out.values())) if len(out) == 1 else evaluate(crail.mixture, env, n, steps)
+    single = len(crail.modules) == 1  # one module: the greedy mixture is that module, evaluated here
+    def record(name):
+        if videos is None or not videos.wants(name, single):
+            return None
+        return functools.partial(videos.record, name, step, "mixture" if single else name)
+    out = {name: evaluate(m.actor, env, n, steps, record=record(name)) for name, m in crail.modules.items()}
+    out["mixture"] = next(iter(out.values())) if single else evaluate(crail.mixture, env, n, steps, record=record("mixture"))
     out["mixture_stochastic"] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM)
     return out
+
+
+class EvalVideos:
+    """Videos of evaluation episodes (``eval.video``): the greedy mixture's first episode, and with
+    ``eval.video_modules`` every module's, rendered at a fixed size every ``eval.video_frame_skip`` steps,
+    annotated with the module acting at each step, written to ``run_dir/videos/<policy>_<frame>.mp4``
+    and sent to the logger (``eval/<policy>/video``)."""
+
+    def __init__(self, cfg: DictConfig, env, run_dir: Path, logger: RunLogger, modules: list[str]) -> None:
+        self.cfg, self.env, self.logger, self.modules = cfg.eval, env, logger, modules
+        self.folder = run_dir / "videos"
+        self.renderer = MujocoRenderer(env, cfg.eval.video_width, cfg.eval.video_height)  # NoGLBackendError
+        self.fps = video_fps(env, cfg.eval.video_frame_skip, cfg.eval.video_fps)
+        self.written: list[Path] = []
+
+    def wants(self, name: str, single: bool) -> bool:
+        return self.cfg.video_modules or name == "mixture" or single
+
+    def record(self, name: str, step: int, label: str, policy, exploration: ExplorationType):
+        """One evaluation episode of ``policy``, rendered; returns its rollout."""
+        episode = record_episode(self.env, policy, self.cfg.max_episode_steps, self.renderer,
+                                 self.cfg.video_frame_skip, exploration)
+        td = episode.rollout
+        if label == "mixture" and "mixture_component" in td.keys():
+            acting, title = td["mixture_component"], "mixture (greedy)"
+        else:  # a module alone: its own colour
+            acting, title = [self.modules.index(name)] * td.shape[0], name
+        frames = annotate_modules(episode.frames, episode.steps, self.modules, acting,
+                                  title=f"{title}, frame {step}: return {episode.episode_return:.0f}")
+        path = write_video(self.folder / f"{label}_{step}.mp4", frames, self.fps)
+        self.written.append(path)
+        self.logger.log_video(f"eval/{label}/video", path, step, frames, self.fps)
+        return td
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def make_eval_videos(cfg: DictConfig, env, run_dir: Path, logger: RunLogger, modules: list[str]) -> EvalVideos | None:
+    """``EvalVideos`` when ``eval.video`` is on and rendering works here; otherwise ``None``, saying why."""
+    if not cfg.eval.video or cfg.eval.episodes == 0:
+        return None
+    try:
+        return EvalVideos(cfg, env, run_dir, logger, modules)
+    except NoGLBackendError as err:
+        print(f"eval.video=true, but no video can be rendered here: {err} The run goes on without videos.", flush=True)
+        return None
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -425,6 +497,41 @@ def _load_checkpoint(run_dir: Path, crail: CRAIL, transitions) -> tuple[dict, di
 
 
 # ----------------------------------------------------------------------------- logs
+class RunLogger:
+    """The logger of ``logger.backend`` (torchrl's CSV, TensorBoard or W&B logger under ``run_dir``), and
+    a CSV copy of every scalar in ``run_dir/logs/scalars/`` whatever the backend: the figures, the
+    summary and the resume's one-row-per-step guarantee read those files."""
+
+    def __init__(self, backend: str, run_dir: Path) -> None:
+        if backend == "wandb":  # the run's folder names the W&B run; its files go to run_dir/wandb/
+            self.logger = get_logger("wandb", logger_name=str(run_dir), experiment_name=run_dir.name,
+                                     wandb_kwargs={"project": "crail_torchrl"})
+        else:
+            self.logger = get_logger(backend, logger_name=str(run_dir), experiment_name="logs")
+        self.csv = self.logger if backend == "csv" else CSVLogger(exp_name="logs", log_dir=str(run_dir))
+
+    def log_scalar(self, name: str, value: float, step: int) -> None:
+        self.logger.log_scalar(name, value, step=step)
+        if self.csv is not self.logger:
+            self.csv.log_scalar(name, value, step=step)
+
+    def log_video(self, tag: str, path: Path, step: int, frames, fps: float) -> None:
+        """The video file ``path`` to the logger (crail_torchrl.record.log_video)."""
+        log_video(self.logger, tag, path, step, frames, fps)
+
+    def close(self) -> None:
+        if self.csv is not self.logger:
+            for f in self.csv.experiment.files.values():
+                f.close()
+            self.csv.experiment.files.clear()
+        finish = getattr(getattr(self.logger, "experiment", None), "finish", None)  # W&B: write the run's files
+        if callable(finish):
+            finish()
+        close = getattr(getattr(self.logger, "experiment", None), "close", None)  # TensorBoard: flush the events
+        if callable(close):
+            close()
+
+
 def _csv_step(row: str) -> int | None:
     """The step of a ``step,value`` row of torchrl's CSV logger, or ``None`` for anything else."""
     parts = row.split(",")
@@ -502,7 +609,8 @@ def run(cfg: DictConfig) -> dict:
     (run_dir / "run.json").write_text(json.dumps(meta, indent=1))
     if not (run_dir / "config.yaml").exists():  # the configuration the run started with, kept on resume
         (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    logger = get_logger(cfg.logger.backend, logger_name=str(run_dir), experiment_name="logs")
+    logger = RunLogger(cfg.logger.backend, run_dir)
+    videos = make_eval_videos(cfg, eval_env, run_dir, logger, modules)
 
     change_at = mass_change_frame(cfg)
     def apply_mass_change():
@@ -584,7 +692,7 @@ def run(cfg: DictConfig) -> dict:
             fps, t_last = frames / (now - t_last), now
             logger.log_scalar("train/fps", fps, step=step)
             if step >= counters["next_eval"] and cfg.eval.episodes > 0:
-                latest_eval = evaluate_all(crail, eval_env, cfg)
+                latest_eval = evaluate_all(crail, eval_env, cfg, videos, step)
                 for name, ret in latest_eval.items():
                     logger.log_scalar(f"eval/{name}/return", ret, step=step)
                 # evaluations at multiples of eval.every_frames (and at the first batch)
@@ -600,7 +708,7 @@ def run(cfg: DictConfig) -> dict:
     bar.close()
     # the final evaluation, once: a rerun of a finished run finds it done in the checkpoint's counters
     if cfg.eval.episodes > 0 and counters.get("last_eval") != counters["frames"]:
-        latest_eval = evaluate_all(crail, eval_env, cfg)
+        latest_eval = evaluate_all(crail, eval_env, cfg, videos, counters["frames"])
         for name, ret in latest_eval.items():
             logger.log_scalar(f"eval/{name}/return", ret, step=counters["frames"])
         counters["last_eval"] = counters["frames"]
@@ -624,8 +732,12 @@ def run(cfg: DictConfig) -> dict:
                    f"agent.seq_len; see docs/results.md.")
         warnings.warn(f"modules {idle} were never updated: {why}", UserWarning, stacklevel=2)
     figures = make_figures(run_dir)
+    written = [] if videos is None else [str(p) for p in videos.written]
+    if videos is not None:
+        videos.close()
+    logger.close()
     return {"eval": latest_eval, "weights": weights, "frames": counters["frames"], "figures": figures,
-            "baselines": baselines}
+            "baselines": baselines, "videos": written}
 
 
 def _postfix(fps, latest_eval, modules, weights) -> str:

@@ -71,12 +71,21 @@ eval:
   episodes: 1                # episodes per evaluation (10 in the paper and the experiment configs'
                              # documented commands; the short main job uses fewer)
   max_episode_steps: 1000
+  video: false               # a video of the first episode of every evaluation of the mixture (greedy), with the
+                             # module acting at each step: run_dir/videos/mixture_<frame>.mp4, also sent to the
+                             # logger (needs an OpenGL backend: MUJOCO_GL=egl or osmesa headless; docs/recipes.md)
+  video_modules: false       # also a video of every module acting alone: run_dir/videos/<module>_<frame>.mp4
+  video_width: 256           # fixed frame size in pixels (even): an MP4 of a 1,000-step episode is ~0.1-0.3 MB
+  video_height: 192
+  video_frame_skip: 2        # render every k-th step: 501 frames for a 1,000-step episode
+  video_fps: null            # null: real time (one frame per video_frame_skip control steps)
 
 checkpoint:
   every_frames: 2000         # periodic checkpoint (modules, optimisers, buffer, counters)
 
 logger:
-  backend: csv               # csv | tensorboard | wandb
+  backend: csv               # csv | tensorboard | wandb (W&B offline: WANDB_MODE=offline); whichever it is, every
+                             # scalar is also written as CSV to run_dir/logs/scalars/, which the figures read
   progress: true             # tqdm progress bar
 
 mass_change:                 # section 4.2: scale one body's mass at a frame
