@@ -275,7 +275,7 @@ def annotate_modules(
     colors = [_rgb(MODULE_COLORS[i % len(MODULE_COLORS)]) for i in range(len(names))]
     n, height, width, _ = frames.shape
     total = max(len(acting_list), 1)
-    font = ImageFont.load_default(size=max(8, height // 16))
+    font = ImageFont.load_default(size=max(10, height // 12))
     bar = np.zeros((max(bar_height, 0), width, 3), dtype=np.uint8)
     for x in range(width):  # each column: the module acting at that fraction of the episode
         bar[:, x] = colors[acting_list[min(x * total // width, total - 1)]] if acting_list else 0
