@@ -1,4 +1,4 @@
-# `make test` and `make train` work from a fresh clone: they build .venv
+# `make test`, `make lint` and `make train` work from a fresh clone: they build .venv
 # if it is missing, install, and run. Override the torch pin with
 #   make test TORCH_VERSION=2.14.1
 PYTHON ?= python3
@@ -9,7 +9,7 @@ MAIN_JOB ?= experiment=cpg eval.episodes=2
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(TORCH_VERSION)
 
-.PHONY: install test train clean
+.PHONY: install test lint train clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,11 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# ruff (pyflakes, pycodestyle, bugbear) on the tree, mypy on the package; settings in pyproject.toml
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m mypy
 
 train: $(STAMP)
 	$(PY) recipes/train.py $(MAIN_JOB)

@@ -42,7 +42,9 @@ def check_finite(tensors, owner: str) -> None:
         >>> check_finite({"observation": torch.tensor([0.0, float("nan")])}, "MyLoss")
         Traceback (most recent call last):
         ...
-        crail_torchrl.utils.NonFiniteInputError: MyLoss: 'observation' holds 1 non-finite value(s) (NaN or inf) out of 2; nothing was computed or updated. Find where they come from (the env, a transform, a reward function) before this module.
+        crail_torchrl.utils.NonFiniteInputError: MyLoss: 'observation' holds 1 non-finite value(s) (NaN or inf)
+        out of 2; nothing was computed or updated. Find where they come from (the env, a transform, a reward
+        function) before this module.
     """
     import torch
 

@@ -56,8 +56,11 @@ def parse_args():
     p.add_argument("--min-std-frac", type=float, default=0.02, help="floor of the CEM std (fraction of range), keeps it exploring")
     p.add_argument("--search-steps", type=int, default=250, help="episode length used to score a candidate during the search")
     p.add_argument("--search-episodes", type=int, default=2, help="episodes whose mean return scores a candidate during the search")
-    p.add_argument("--rescore", type=int, default=6, help="best candidates (plus the final CEM mean) re-scored over full-length episodes at the end")
-    p.add_argument("--rescore-episodes", type=int, default=3, help="full-length episodes per finalist; the finalist with the best worst-episode return wins (an open-loop gait can flip the cheetah)")
+    p.add_argument("--rescore", type=int, default=6,
+                   help="best candidates (plus the final CEM mean) re-scored over full-length episodes at the end")
+    p.add_argument("--rescore-episodes", type=int, default=3,
+                   help="full-length episodes per finalist; the finalist with the best worst-episode return wins "
+                        "(an open-loop gait can flip the cheetah)")
     p.add_argument("--eval-steps", type=int, default=1000, help="episode length of the final evaluation")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes of the final evaluation")
     p.add_argument("--gamma", type=float, default=5.0, help="Hopf radial convergence rate (1/s), fixed during the search")

@@ -100,10 +100,10 @@ def test_per_decision_loss_and_value_targets_by_hand(weighting, baseline):
 
     sn = weighting.endswith("self_normalized")
     log_pi = [[_log_pi(3 * k + t, U[k][t]) for t in range(T)] for k in range(B)]
-    l = [[log_pi[k][t] - LOG_MU[k][t] for t in range(T)] for k in range(B)]
+    log_rho = [[log_pi[k][t] - LOG_MU[k][t] for t in range(T)] for k in range(B)]
 
     def span(t, t2):  # w(rho_{t:t2}) for both sequences
-        return _hand_weights([sum(l[k][t:t2 + 1]) for k in range(B)], sn)
+        return _hand_weights([sum(log_rho[k][t:t2 + 1]) for k in range(B)], sn)
 
     w0 = [span(0, t) for t in range(T)]  # w0[t][k] = w(rho_{0:t}^k)
     if baseline == "mean":
@@ -139,7 +139,7 @@ def test_per_decision_loss_and_value_targets_by_hand(weighting, baseline):
     assert out["rho_ess"].item() == pytest.approx(ess(w0[T - 1]), rel=1e-4)
     assert out["rho_ess_per_decision"].item() == pytest.approx(sum(ess(w) for w in w0) / T, rel=1e-4)
     assert out["rho_zero_frac"].item() == 0.0
-    assert out["log_rho_mean"].item() == pytest.approx(sum(map(sum, l)) / B, rel=1e-4)
+    assert out["log_rho_mean"].item() == pytest.approx(sum(map(sum, log_rho)) / B, rel=1e-4)
 
 
 def test_self_normalized_per_decision_weights_are_finite_with_mean_one_at_every_step():
@@ -200,7 +200,7 @@ def test_bootstrap_adds_the_discounted_tail_value_except_after_termination(weigh
     on = ISReinforceLoss(_actor(), _critic(), gamma=GAMMA, weighting=weighting, bootstrap=True)
     off = ISReinforceLoss(_actor(), _critic(), gamma=GAMMA, weighting=weighting, bootstrap=False)
     log_pi = [[_log_pi(3 * k + t, U[k][t]) for t in range(T)] for k in range(B)]
-    l = [[log_pi[k][t] - LOG_MU[k][t] for t in range(T)] for k in range(B)]
+    log_rho = [[log_pi[k][t] - LOG_MU[k][t] for t in range(T)] for k in range(B)]
     sn = weighting.endswith("self_normalized")
 
     # window cut at T: + gamma^{T-t} w(rho_{t:T-1}) V(x_T)
@@ -208,7 +208,7 @@ def test_bootstrap_adds_the_discounted_tail_value_except_after_termination(weigh
     extra = (_targets(on, data) - _targets(off, data)).numpy()
     expected = np.zeros((B, T))
     for t in range(T):
-        w = _hand_weights([sum(l[k][t:]) for k in range(B)], sn)
+        w = _hand_weights([sum(log_rho[k][t:]) for k in range(B)], sn)
         for k in range(B):
             expected[k, t] = GAMMA ** (T - t) * w[k] * C[6 + k]
     np.testing.assert_allclose(extra, expected, rtol=1e-4, atol=1e-6)
@@ -220,9 +220,9 @@ def test_bootstrap_adds_the_discounted_tail_value_except_after_termination(weigh
     expected = np.zeros((B, T))
     for t in range(2):
         if sn:  # the weight of sequence 0's last reward r_1, normalised with sequence 1 at (t, 1)
-            w = _hand_weights([sum(l[0][t:2]), sum(l[1][t:2])], True)[0]
+            w = _hand_weights([sum(log_rho[0][t:2]), sum(log_rho[1][t:2])], True)[0]
         else:  # w(rho_{t:1}), the ratio of the rest of sequence 0 (masked after its end)
-            w = math.exp(sum(l[0][t:2]))
+            w = math.exp(sum(log_rho[0][t:2]))
         expected[0, t] = GAMMA ** (2 - t) * w * C[2]
     np.testing.assert_allclose(extra[0, :2], expected[0, :2], rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(extra[1], 0.0, atol=1e-6)

@@ -91,7 +91,7 @@ def test_mixture_components_whose_specs_disagree_are_an_error():
         "dtype": Bounded(-1.0, 1.0, (ACT,), dtype=torch.float64),
         "class": Unbounded((ACT,)),
     }
-    for what, spec in other.items():
+    for spec in other.values():
         second = make_actor("RBF", "stochastic", OBS, SPEC)
         second.spec = Composite(action=spec)
         with pytest.raises(ValueError, match=r"action specs disagree: .*'a' has BoundedContinuous\(shape=\(3,\).*'b' has"):

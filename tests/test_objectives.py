@@ -322,7 +322,8 @@ def test_eq7_value_targets_by_hand(weighting):
     loss = ISReinforceLoss(_linear_1d_actor(w, b, log_std), _const_value(V), gamma=gamma, weighting=weighting, truncation=C)
     out = loss(_sequences(x, u, log_mu, r))
     T = 3
-    rho_tail = [[math.exp(sum(_hand_log_pi(w, b, s, x[k][t2], u[k][t2]) - log_mu[k][t2] for t2 in range(t, T))) for t in range(T)] for k in range(2)]
+    rho_tail = [[math.exp(sum(_hand_log_pi(w, b, s, x[k][t2], u[k][t2]) - log_mu[k][t2] for t2 in range(t, T)))
+                 for t in range(T)] for k in range(2)]
     G = [[sum(gamma ** (t2 - t) * r[k][t2] for t2 in range(t, T)) for t in range(T)] for k in range(2)]
     if weighting == "truncated":
         rho_tail = [[min(p, C) for p in row] for row in rho_tail]
@@ -600,9 +601,9 @@ def test_no_entropy_mixing_value_leaves_out_the_entropy_bonus():
     loss = SACBCLoss(actor, make_critic("RBF", "Q", OBS, ACT), make_critic("RBF", "V", OBS), mixing_value="no_entropy")
     loss.make_value_estimator(gamma=0.9)
     soft = SACBCLoss(actor, make_critic("RBF", "Q", OBS, ACT), make_critic("RBF", "V", OBS))
-    for l in (loss, soft):
+    for each in (loss, soft):
         with torch.no_grad():
-            for p in l.value_network_params.values(True, True):
+            for p in each.value_network_params.values(True, True):
                 p.fill_(0.7)
     data = transitions()
     torch.testing.assert_close(loss.state_value(data), torch.full((N, 1), 0.7))  # nothing before an update
