@@ -1,4 +1,7 @@
 """Evaluation videos: real headless MuJoCo rendering on both backends, a few frames each."""
+import importlib.util
+from pathlib import Path
+
 import imageio.v3 as iio
 import numpy as np
 import pytest
@@ -11,6 +14,8 @@ from crail_torchrl.record import (
 )
 
 from test_recipes import config, train  # the recipe and its tiny budgets
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 BACKENDS = ["gymnasium", "dm_control"]
 
@@ -124,3 +129,16 @@ def test_train_without_gl_goes_on_without_videos(tmp_path, monkeypatch, capsys):
 def test_bad_video_settings_are_named(tmp_path, override, message):
     with pytest.raises(ValueError, match=message):
         train.validate(config(tmp_path, override))
+
+
+def test_video_of_a_trained_run(tmp_path):
+    spec = importlib.util.spec_from_file_location("crail_video", RECIPES / "video.py")
+    video = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(video)
+    run_dir = tmp_path / "run"
+    train.run(config(run_dir, "experiment=cpg"))
+    out = video.main([str(run_dir), "--out", str(tmp_path / "v.gif"), "--steps", "6", "--width", "64", "--height", "48"])
+    assert iio.imread(out).shape == (4, 48, 64, 3)  # steps 0, 2, 4, 6
+    with pytest.raises(SystemExit, match=r"Unknown policy 'sac'; valid policies: \['mixture', 'mixture_stochastic', "
+                                         r"'reinforce_base'"):
+        video.main([str(run_dir), "--out", str(tmp_path / "v.mp4"), "--policy", "sac"])
