@@ -275,7 +275,8 @@ def annotate_modules(
     colors = [_rgb(MODULE_COLORS[i % len(MODULE_COLORS)]) for i in range(len(names))]
     n, height, width, _ = frames.shape
     total = max(len(acting_list), 1)
-    font = ImageFont.load_default(size=max(10, height // 12))
+    font_size = max(10, height // 12)
+    font = ImageFont.load_default(size=font_size)
     bar = np.zeros((max(bar_height, 0), width, 3), dtype=np.uint8)
     for x in range(width):  # each column: the module acting at that fraction of the episode
         bar[:, x] = colors[acting_list[min(x * total // width, total - 1)]] if acting_list else 0
@@ -289,7 +290,7 @@ def annotate_modules(
         for k, line in enumerate(lines):
             color = colors[module] if k == len(lines) - 1 else (255, 255, 255)
             draw.text((4, y), line, fill=color, font=font, stroke_width=2, stroke_fill=(0, 0, 0))
-            y += font.size + 4
+            y += font_size + 4
         pixels = np.asarray(image).copy()
         if bar_height > 0:
             pixels[height - bar_height:] = bar
@@ -320,9 +321,10 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     if kind == "mp4":
         # yuv420p: playable everywhere (browsers, W&B); crf 28 keeps a 1,000-step episode near 1 MB
-        with imageio.get_writer(path, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=None,
-                                pixelformat="yuv420p", macro_block_size=2,
-                                output_params=["-crf", "28", "-preset", "veryfast"]) as writer:
+        writer: Any = imageio.get_writer(path, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=None,
+                                         pixelformat="yuv420p", macro_block_size=2,
+                                         output_params=["-crf", "28", "-preset", "veryfast"])
+        with writer:
             for frame in frames:
                 writer.append_data(frame)
     else:
@@ -392,7 +394,8 @@ def log_video(logger: Any, tag: str, path: str | Path, step: int, frames: np.nda
     if isinstance(logger, WandbLogger):
         import wandb
 
-        logger.log_metrics({tag: wandb.Video(str(path), format=path.suffix.lstrip("."))}, step=step)
+        video = wandb.Video(str(path), format="gif") if path.suffix.lower() == ".gif" else wandb.Video(str(path), format="mp4")
+        logger.log_metrics({tag: video}, step=step)
         return f"W&B run {logger.experiment.id} ({tag}, step {step})"
     raise TypeError(f"log_video supports torchrl's CSVLogger, TensorboardLogger and WandbLogger, got "
                     f"{type(logger).__name__}.")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any, Mapping
 
 __all__ = ["NonFiniteInputError", "check_coef", "check_finite"]
 
@@ -24,7 +25,7 @@ def check_coef(name: str, value: float) -> float:
 class NonFiniteInputError(ValueError):
     """An input tensor holds NaN or infinite entries: ``key`` names the tensor, ``owner`` the module that got it."""
 
-    def __init__(self, key, owner: str, count: int, numel: int):
+    def __init__(self, key: object, owner: str, count: int, numel: int) -> None:
         self.key, self.owner = key, owner
         super().__init__(
             f"{owner}: {key!r} holds {count} non-finite value(s) (NaN or inf) out of {numel}; nothing was computed "
@@ -32,7 +33,7 @@ class NonFiniteInputError(ValueError):
         )
 
 
-def check_finite(tensors, owner: str) -> None:
+def check_finite(tensors: Mapping[Any, Any], owner: str) -> None:
     """Raises :class:`NonFiniteInputError` for the first floating-point tensor of ``tensors``
     (key -> tensor) that is not finite everywhere. One device synchronisation for all of them.
 

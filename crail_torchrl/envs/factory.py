@@ -8,6 +8,7 @@ bookkeeping transforms (``InitTracker``, ``StepCounter``, ``RewardSum``).
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import torch
 from torchrl.envs import (
@@ -62,7 +63,7 @@ def resolve_task(task: str, backend: str = "gymnasium") -> str:
     raise ValueError(f"Unknown task {task!r}; valid tasks: {valid}.")
 
 
-def _base_env(task_id: str, backend: str, device, **options):
+def _base_env(task_id: str, backend: str, device: torch.device | str, **options: Any) -> GymEnv | DMControlEnv:
     if backend == "gymnasium":
         return GymEnv(task_id, device=device, **options)
     domain, name = task_id.split("-", 1)
@@ -76,7 +77,7 @@ def make_env(
     *,
     device: torch.device | str = "cpu",
     max_episode_steps: int | None = None,
-    **options,
+    **options: Any,
 ) -> TransformedEnv:
     """Builds a TorchRL env for one of the paper's tasks.
 

@@ -1,7 +1,10 @@
 """One replay storage D, two views of it: random transitions and sequences of length T."""
 from __future__ import annotations
 
+from typing import Any
+
 import torch
+from tensordict import NestedKey, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 
@@ -24,14 +27,14 @@ class CheckedReplayBuffer(TensorDictReplayBuffer):
     update step, so the losses trained from this buffer need not check again.
     """
 
-    def _check(self, data) -> None:
+    def _check(self, data: TensorDictBase) -> None:
         check_finite(dict(data.items(True, True)), f"{type(self).__name__}.extend")
 
-    def add(self, data):
+    def add(self, data: TensorDictBase) -> int:
         self._check(data)
         return super().add(data)
 
-    def extend(self, data, *args, **kwargs):
+    def extend(self, data: TensorDictBase, *args: Any, **kwargs: Any) -> torch.Tensor:
         self._check(data)
         return super().extend(data, *args, **kwargs)
 
@@ -42,7 +45,7 @@ def make_replay_buffers(
     num_sequences: int,
     seq_len: int,
     *,
-    traj_key=("collector", "traj_ids"),
+    traj_key: NestedKey = ("collector", "traj_ids"),
     sequence_sampler: str = "slice",
     device: torch.device | str | None = None,
 ) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
@@ -96,7 +99,7 @@ def make_replay_buffers(
     return transitions, sequences
 
 
-def sample_sequences(sequences: TensorDictReplayBuffer):
+def sample_sequences(sequences: TensorDictReplayBuffer) -> TensorDictBase | None:
     """A batch of sequences, or ``None`` while the storage cannot serve one: fewer than
     ``batch_size`` steps or no trajectory of ``slice_len`` steps yet for the slice sampler,
     fewer than T steps for the window sampler (REINFORCE then waits; SAC and DPG go on).

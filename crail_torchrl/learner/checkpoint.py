@@ -30,6 +30,7 @@ from typing import Any, Mapping
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.data import ReplayBuffer
 
 __all__ = [
     "CheckpointError",
@@ -57,7 +58,7 @@ class CheckpointError(RuntimeError):
         )
 
 
-def _paths(directory: Path) -> tuple[Path, Path, Path]:
+def _paths(directory: str | Path) -> tuple[Path, Path, Path]:
     directory = Path(directory)
     return directory, directory.with_name(directory.name + ".tmp"), directory.with_name(directory.name + ".old")
 
@@ -102,7 +103,7 @@ def save_checkpoint(directory: str | Path, files: Mapping[str, Any], info: Mappi
     final, tmp, old = _paths(directory)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    entries = {}
+    entries: dict[str, dict[str, Any]] = {}
     for name, obj in files.items():
         torch.save(obj, tmp / name)
         _fsync(tmp / name)
@@ -194,7 +195,7 @@ def load_checkpoint_files(directory: str | Path, names: tuple[str, ...]) -> dict
     return out
 
 
-def buffer_state(buffer) -> dict[str, Any]:
+def buffer_state(buffer: ReplayBuffer) -> dict[str, Any]:
     """The filled part of a replay buffer's storage, as a compact copy, and its writer's state.
 
     Slicing a ``LazyTensorStorage`` gives a view: saving it would save the whole
@@ -206,7 +207,7 @@ def buffer_state(buffer) -> dict[str, Any]:
     return {"data": data, "writer": buffer.writer.state_dict()}
 
 
-def load_buffer_state(buffer, state: Mapping[str, Any]) -> None:
+def load_buffer_state(buffer: ReplayBuffer, state: Mapping[str, Any]) -> None:
     """Refills ``buffer`` from :func:`buffer_state` (on the buffer's storage device) and restores its writer."""
     data = state["data"]
     if isinstance(data, TensorDictBase) and data.numel():

@@ -1,10 +1,13 @@
 """Sequences of T consecutive steps that may run past the end of their episode."""
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import NestedKey
 from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.data.replay_buffers.storages import Storage
 
 __all__ = ["EpisodeWindowSampler"]
 
@@ -46,14 +49,15 @@ class EpisodeWindowSampler(Sampler):
         True
     """
 
-    def __init__(self, seq_len: int, *, traj_key=("collector", "traj_ids"), done_key=("next", "done"), max_tries: int = 100):
+    def __init__(self, seq_len: int, *, traj_key: NestedKey = ("collector", "traj_ids"), done_key: NestedKey = ("next", "done"),
+                 max_tries: int = 100) -> None:
         super().__init__()
         if int(seq_len) < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len!r}.")
         self.seq_len = int(seq_len)
         self.traj_key, self.done_key, self.max_tries = traj_key, done_key, int(max_tries)
 
-    def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         T = self.seq_len
         if batch_size % T:
             raise ValueError(f"batch_size={batch_size} must be a multiple of seq_len={T}.")
@@ -82,13 +86,13 @@ class EpisodeWindowSampler(Sampler):
                 return index.reshape(-1), {}
         raise RuntimeError(f"no window of {T} steps without a trajectory break before its first done after {self.max_tries} tries.")
 
-    def _empty(self):
+    def _empty(self) -> None:
         pass
 
-    def dumps(self, path):
+    def dumps(self, path: str | Path) -> None:
         ...
 
-    def loads(self, path):
+    def loads(self, path: str | Path) -> None:
         ...
 
     def state_dict(self) -> dict[str, Any]:

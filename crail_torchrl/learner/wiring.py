@@ -65,5 +65,5 @@ def make_mixture(
     target = mixture.as_stepwise()
     for loss in losses:
         if isinstance(loss, BehaviourCloningMixin):
-            loss.behaviour_policy = target
+            loss.set_behaviour_policy(target)
     return mixture

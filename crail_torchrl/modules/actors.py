@@ -6,7 +6,7 @@ importance-sampling losses evaluate (see ``densities.py``).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -21,7 +21,7 @@ from crail_torchrl.modules.densities import squashed_normal_log_prob, squashed_n
 __all__ = ["DeterministicActor", "GlobalLogStdGaussian", "StateDependentActor", "StochasticActor", "check_action_spec"]
 
 
-def check_action_spec(action_spec) -> Bounded:
+def check_action_spec(action_spec: object) -> Bounded:
     """Checks that ``action_spec`` is bounded in [-1, 1], as ``make_env`` provides."""
     if not isinstance(action_spec, Bounded):
         raise ValueError(f"action_spec must be a Bounded spec in [-1, 1], got {type(action_spec).__name__}.")
@@ -47,13 +47,14 @@ class GlobalLogStdGaussian(nn.Module):
         log_std_bounds (tuple): clamp range. Defaults to ``(-5.0, 2.0)``.
     """
 
-    def __init__(self, net: nn.Module, action_dim: int, init_log_std: float = 0.0, log_std_bounds=(-5.0, 2.0)):
+    def __init__(self, net: nn.Module, action_dim: int, init_log_std: float = 0.0,
+                 log_std_bounds: tuple[float, float] = (-5.0, 2.0)) -> None:
         super().__init__()
         self.net = net
         self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
         self.log_std_bounds = tuple(log_std_bounds)
 
-    def forward(self, *inputs: torch.Tensor):
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc = self.net(*inputs)
         scale = self.log_std.clamp(*self.log_std_bounds).exp().expand_as(loc)
         return loc, scale
@@ -173,7 +174,7 @@ class _SquashedMean(nn.Module):
         self.net = net
         self.exploration_scale = exploration_scale
 
-    def forward(self, *inputs):
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         loc = self.net(*inputs)
         action = torch.tanh(loc)
         return loc, action, squashed_normal_log_prob(loc.detach(), self.exploration_scale, action.detach())
@@ -235,7 +236,7 @@ class DeterministicActor(TensorDictModule):
             raise ValueError(f"exploration_scale must be > 0, got {value!r}.")
         self.module.exploration_scale = float(value)
 
-    def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
+    def forward(self, tensordict: TensorDictBase, *args: Any, **kwargs: Any) -> TensorDictBase:
         tensordict = super().forward(tensordict, *args, **kwargs)
         # "action_log_prob" is written in every mode (as a ProbabilisticActor
         # does), so that a Collector keeps it

@@ -22,7 +22,7 @@ steps.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -30,10 +30,13 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
 
+if TYPE_CHECKING:
+    from torchrl.envs.transforms import TensorDictPrimer
+
 __all__ = ["HopfCPG"]
 
 
-def _as_vector(name: str, value, size: int | None = None) -> torch.Tensor:
+def _as_vector(name: str, value: Sequence[float] | torch.Tensor, size: int | None = None) -> torch.Tensor:
     t = torch.as_tensor(value, dtype=torch.float32).flatten()
     if t.numel() == 0:
         raise ValueError(f"{name} must have at least one entry, got {value!r}.")
@@ -121,10 +124,10 @@ class HopfCPG(TensorDictModuleBase):
         is_init_key: NestedKey = "is_init",
     ):
         super().__init__()
-        amplitude = _as_vector("amplitude", amplitude)
-        dim = amplitude.numel()
-        phase = _as_vector("phase", phase, dim)
-        offset = torch.zeros(dim) if offset is None else _as_vector("offset", offset, dim)
+        amplitudes = _as_vector("amplitude", amplitude)
+        dim = amplitudes.numel()
+        phases = _as_vector("phase", phase, dim)
+        offsets = torch.zeros(dim) if offset is None else _as_vector("offset", offset, dim)
         for name, value in (("frequency", frequency), ("dt", dt), ("gamma", gamma), ("mu", mu)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}.")
@@ -134,9 +137,9 @@ class HopfCPG(TensorDictModuleBase):
             raise ValueError(f"init_radius must be a finite number >= 0, got {init_radius!r}.")
         if isinstance(state_key, tuple) and state_key[0] == "next":
             raise ValueError(f"state_key must not be under 'next' (the next state goes there), got {state_key!r}.")
-        self.register_buffer("amplitude", amplitude)
-        self.register_buffer("phase", phase)
-        self.register_buffer("offset", offset)
+        self.register_buffer("amplitude", amplitudes)
+        self.register_buffer("phase", phases)
+        self.register_buffer("offset", offsets)
         self.register_buffer("init_state", torch.tensor([float(init_radius), 0.0]))
         self.frequency = float(frequency)
         self.dt = float(dt)
@@ -212,7 +215,7 @@ class HopfCPG(TensorDictModuleBase):
         tensordict.set(self.out_keys[1], self.step_state(state))
         return tensordict
 
-    def make_tensordict_primer(self):
+    def make_tensordict_primer(self) -> TensorDictPrimer:
         """A ``TensorDictPrimer`` that puts the initial oscillator state in the tensordict at every reset.
 
         Append it to the env (``env.append_transform(cpg.make_tensordict_primer())``)

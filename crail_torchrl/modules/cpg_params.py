@@ -28,8 +28,10 @@ step).
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 from torchrl.data import Bounded
+from torchrl.envs import EnvBase
 
 from crail_torchrl.modules.cpg import HopfCPG
 from crail_torchrl.modules.fixed import FixedPolicy
@@ -61,7 +63,7 @@ HALFCHEETAH_CPG_PARAMS: dict[str, dict] = {
 }
 
 
-def cpg_policy_from_params(params: dict, *, exploration_scale: float = 0.3, **kwargs) -> FixedPolicy:
+def cpg_policy_from_params(params: dict, *, exploration_scale: float = 0.3, **kwargs: Any) -> FixedPolicy:
     """Builds a :class:`FixedPolicy` around a :class:`HopfCPG` from a parameter dict.
 
     Args:
@@ -98,7 +100,7 @@ def cpg_policy_from_params(params: dict, *, exploration_scale: float = 0.3, **kw
     return FixedPolicy(cpg, spec, exploration_scale=exploration_scale, **kwargs)
 
 
-def halfcheetah_cpg(backend: str = "gymnasium", *, exploration_scale: float = 0.3, **kwargs) -> FixedPolicy:
+def halfcheetah_cpg(backend: str = "gymnasium", *, exploration_scale: float = 0.3, **kwargs: Any) -> FixedPolicy:
     """The shipped HalfCheetah CPG as a :class:`FixedPolicy` (open loop, 6 joints).
 
     Add its primer to the env so the oscillator state is carried across steps.
@@ -126,7 +128,7 @@ def halfcheetah_cpg(backend: str = "gymnasium", *, exploration_scale: float = 0.
     return cpg_policy_from_params(copy.deepcopy(HALFCHEETAH_CPG_PARAMS[backend]), exploration_scale=exploration_scale, **kwargs)
 
 
-def env_control_dt(env) -> float:
+def env_control_dt(env: EnvBase) -> float:
     """The control time step (seconds per env step) of a ``make_env`` env, read from the backend.
 
     Examples:

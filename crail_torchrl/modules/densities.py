@@ -55,7 +55,7 @@ def squashed_normal_log_prob(
     return (normal - log_det).sum(-1)
 
 
-def squashed_normal_sample(loc: torch.Tensor, scale: torch.Tensor | float, generator=None) -> torch.Tensor:
+def squashed_normal_sample(loc: torch.Tensor, scale: torch.Tensor | float, generator: torch.Generator | None = None) -> torch.Tensor:
     """Draws ``tanh(loc + scale * noise)`` (differentiable in ``loc`` and ``scale``)."""
     if generator is None:
         noise = torch.randn_like(loc)  # the same draws; torch.compile cannot trace generator=None

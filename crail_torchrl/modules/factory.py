@@ -1,6 +1,8 @@
 """Builds any actor or critic from any of the paper's approximators."""
 from __future__ import annotations
 
+from typing import Any
+
 from torchrl.data import Bounded
 
 from crail_torchrl.modules.actors import DeterministicActor, StateDependentActor, StochasticActor
@@ -13,8 +15,8 @@ ACTOR_KINDS = ("stochastic", "state_dependent", "deterministic")
 
 
 def make_actor(
-    preset: str | ApproximatorSpec, kind: str, obs_dim: int, action_spec: Bounded, **kwargs
-) -> StochasticActor | DeterministicActor:
+    preset: str | ApproximatorSpec, kind: str, obs_dim: int, action_spec: Bounded, **kwargs: Any
+) -> StochasticActor | DeterministicActor | StateDependentActor:
     """An actor whose policy network is ``preset``'s ``"pi"`` approximator.
 
     Args:
@@ -41,7 +43,9 @@ def make_actor(
     return cls(net, action_spec, **kwargs)
 
 
-def make_critic(preset: str | ApproximatorSpec, role: str, obs_dim: int, action_dim: int | None = None):
+def make_critic(
+    preset: str | ApproximatorSpec, role: str, obs_dim: int, action_dim: int | None = None
+) -> StateValueCritic | ActionValueCritic:
     """``V(x)`` (``role="V"``) or ``Q(x, u)`` (``role="Q"``, needs ``action_dim``) from ``preset``."""
     if role == "V":
         return StateValueCritic(make_approximator(preset, "V", obs_dim, 1))

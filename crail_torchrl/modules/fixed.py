@@ -142,7 +142,7 @@ class FixedPolicy(TensorDictModuleBase):
         self.action_dim = action_dim
         self.exploration_scale = float(exploration_scale)
         self.eps = float(eps)
-        if self.stateful:
+        if isinstance(controller, TensorDictModuleBase):  # self.stateful
             self.controller_in_keys = list(controller.in_keys)
             self.controller_out_key = controller.out_keys[0]
             self.state_out_keys = [k for k in controller.out_keys[1:]]

@@ -7,7 +7,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 
@@ -19,7 +19,7 @@ __all__ = ["MODES", "MixtureActor"]
 MODES = ("stepwise", "episodic")
 
 
-def _action_spec(actor) -> Bounded:
+def _action_spec(actor: TensorDictModuleBase) -> Bounded:
     spec = getattr(actor, "spec", None)
     if isinstance(spec, Composite):
         spec = spec.get("action", None)
@@ -28,9 +28,9 @@ def _action_spec(actor) -> Bounded:
     return spec
 
 
-def _describe(spec) -> str:
+def _describe(spec: TensorSpec) -> str:
     low, high = getattr(getattr(spec, "space", None), "low", None), getattr(getattr(spec, "space", None), "high", None)
-    bounds = "" if low is None else f" in [{low.min().item()}, {high.max().item()}]"
+    bounds = "" if low is None or high is None else f" in [{low.min().item()}, {high.max().item()}]"
     return f"{type(spec).__name__}(shape={tuple(spec.shape)}{bounds}, dtype={spec.dtype}, device={spec.device})"
 
 
@@ -245,7 +245,7 @@ class MixtureActor(TensorDictModuleBase):
         previous = previous.reshape(fresh.shape).to(fresh.dtype)
         return torch.where(is_init | (previous < 0), fresh, previous)
 
-    def make_tensordict_primer(self):
+    def make_tensordict_primer(self) -> TensorDictPrimer | None:
         """The env transforms that carry the mixture's state across steps, or ``None``.
 
         In episodic mode: the chosen component (reset to -1). For stateful

@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Composite, Unbounded
 
@@ -41,7 +41,7 @@ class UniformRandomPolicy(TensorDictModuleBase):
         check_action_spec(action_spec)
         self.action_dim = action_spec.shape[-1]
         self.spec = Composite(action=action_spec, action_log_prob=Unbounded(shape=action_spec.shape[:-1]))
-        self.in_keys = []
+        self.in_keys: list[NestedKey] = []
         self.out_keys = ["action", "action_log_prob", "selected_log_prob"]
 
     @torch.no_grad()

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from torch import nn
 from torchrl.modules import MLP
@@ -21,7 +22,7 @@ class ApproximatorSpec:
     kind: str
     cells: tuple[int, ...]
 
-    def build(self, in_features: int, out_features: int, **kwargs) -> nn.Module:
+    def build(self, in_features: int, out_features: int, **kwargs: Any) -> nn.Module:
         if self.kind == "mlp":
             # ReLU hidden layers, linear output (section 4.1).
             return MLP(
@@ -51,7 +52,7 @@ PRESETS: dict[str, dict[str, ApproximatorSpec]] = {
 }
 
 
-def make_approximator(preset: str | ApproximatorSpec, role: str, in_features: int, out_features: int, **kwargs) -> nn.Module:
+def make_approximator(preset: str | ApproximatorSpec, role: str, in_features: int, out_features: int, **kwargs: Any) -> nn.Module:
     """Builds the approximator of ``preset`` for ``role``.
 
     Args:

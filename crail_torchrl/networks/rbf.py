@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any, Iterator, Sequence
 
 import torch
 from torch import nn
@@ -30,7 +31,8 @@ RBF_LR = {"sac": 1e-2, "sac2": 1e-2, "dpg": 1e-3, "reinforce": 1e-3}
 
 
 def input_statistics(
-    x: torch.Tensor, method: str = "quantile", *, quantile: float = DEFAULT_INPUT_QUANTILE, low=-1.0, high=1.0
+    x: torch.Tensor, method: str = "quantile", *, quantile: float = DEFAULT_INPUT_QUANTILE,
+    low: float | torch.Tensor = -1.0, high: float | torch.Tensor = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-dimension ``(loc, scale)`` such that ``(x - loc) / scale`` lies on the box ``[low, high]``.
 
@@ -138,6 +140,12 @@ class NormalizedRBF(nn.Module):
         True
     """
 
+    # parameters or buffers, registered in __init__
+    centers: torch.Tensor
+    scales: torch.Tensor
+    input_loc: torch.Tensor
+    input_scale: torch.Tensor
+
     def __init__(
         self,
         in_features: int,
@@ -229,7 +237,8 @@ class NormalizedRBF(nn.Module):
 
     @torch.no_grad()
     def fit_inputs(
-        self, x: torch.Tensor, *, method: str = "quantile", quantile: float = DEFAULT_INPUT_QUANTILE, dims=None
+        self, x: torch.Tensor, *, method: str = "quantile", quantile: float = DEFAULT_INPUT_QUANTILE,
+        dims: slice | Sequence[int] | torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Standardises the inputs from observed data ``x``: their range goes onto the centres' box.
 
@@ -294,7 +303,7 @@ class NormalizedRBF(nn.Module):
         return f"in_features={self.in_features}, out_features={self.out_features}, num_bases={self.num_bases}"
 
 
-def _functional_networks(module: nn.Module):
+def _functional_networks(module: nn.Module) -> Iterator[tuple[str, nn.Module, list[Any]]]:
     """``(name, network, [param tensordicts])`` of a torchrl ``LossModule``; nothing for other modules.
 
     A loss keeps each network's parameters and buffers in ``<name>_params``
@@ -366,7 +375,7 @@ def fit_rbf_inputs(
         ['module']
     """
     obs_dim = observation.shape[-1]
-    widths = {obs_dim: (observation, None)}
+    widths: dict[int, tuple[torch.Tensor, slice | None]] = {obs_dim: (observation, None)}
     if action is not None:
         if action.shape[:-1] != observation.shape[:-1]:
             raise ValueError(
@@ -376,7 +385,7 @@ def fit_rbf_inputs(
         joint = torch.cat([observation, action.to(observation.dtype)], -1)
         widths[joint.shape[-1]] = (joint, None if fit_action_dims else slice(0, obs_dim))
 
-    def data_for(name: str, rbf: NormalizedRBF):
+    def data_for(name: str, rbf: NormalizedRBF) -> tuple[torch.Tensor, slice | None]:
         if rbf.in_features not in widths:
             given = f"observation={obs_dim}"
             if action is not None:
@@ -390,7 +399,7 @@ def fit_rbf_inputs(
 
     fitted, seen = [], set()
 
-    def fit(name: str, rbf: NormalizedRBF):
+    def fit(name: str, rbf: NormalizedRBF) -> tuple[torch.Tensor, torch.Tensor]:
         x, dims = data_for(name, rbf)
         loc, scale = rbf.fit_inputs(x, method=method, quantile=quantile, dims=dims)
         if id(rbf) not in seen:
