@@ -23,10 +23,10 @@ install: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# ruff (pyflakes, pycodestyle, bugbear) on the tree, mypy on the package; settings in pyproject.toml
+# ruff (pyflakes, pycodestyle, bugbear) on the tree, mypy on the package; settings in pyproject.toml.
+# Both run; the target fails if either finds something.
 lint: $(STAMP)
-	$(PY) -m ruff check .
-	$(PY) -m mypy
+	status=0; $(PY) -m ruff check . || status=1; $(PY) -m mypy || status=1; exit $$status
 
 train: $(STAMP)
 	$(PY) recipes/train.py $(MAIN_JOB)

@@ -12,7 +12,9 @@ end of a run). It reads the run folders written by ``recipes/train.py``::
     <run_dir>/logs/scalars/train/mass_scale.csv     (optional) the frame of the mass change (Sec. 4.2)
 
 Every CSV is torchrl's ``CSVLogger`` format: lines ``step,value`` with no
-header, ``step`` counted in environment frames.
+header, ``step`` counted in environment frames. ``recipes/train.py`` writes
+them whatever its ``logger.backend`` (csv, tensorboard or wandb), so the
+figures of a run do not depend on the logger it used.
 
 Usage::
 
