@@ -9,14 +9,18 @@ caption in the module's colour and a bar of the whole episode);
 :func:`write_video` writes an MP4 (H.264) or a GIF; :func:`log_video` sends
 the file to a torchrl logger.
 
->>> import torch
+>>> import tempfile
+>>> from pathlib import Path
 >>> from crail_torchrl.envs import make_env
 >>> from crail_torchrl.modules import UniformRandomPolicy
 >>> env = make_env("halfcheetah", backend="dm_control", seed=0)
->>> with MujocoRenderer(env, width=64, height=48) as renderer:  # doctest: +SKIP
+>>> with MujocoRenderer(env, width=64, height=48) as renderer:
 ...     episode = record_episode(env, UniformRandomPolicy(env.full_action_spec["action"]), 10, renderer, frame_skip=5)
->>> episode.frames.shape  # doctest: +SKIP
-(3, 48, 64, 3)
+>>> episode.steps, episode.frames.shape
+([0, 5, 10], (3, 48, 64, 3))
+>>> frames = annotate_modules(episode.frames, episode.steps, ["random"], title="uniform random")
+>>> write_video(Path(tempfile.mkdtemp()) / "random.mp4", frames, fps=video_fps(env, frame_skip=5)).suffix
+'.mp4'
 
 Rendering needs an OpenGL backend: ``MUJOCO_GL=egl`` (EGL, headless, the
 default tried first) or ``MUJOCO_GL=osmesa`` (software), or ``glfw`` with a
