@@ -158,10 +158,11 @@ def test_one_module_batch_writes_do_not_reach_the_next_module():
 
 
 def test_compiled_update_matches_eager():
-    """compile=True gives the eager update's losses and parameters (same random draws)."""
+    """compile=True gives the eager update's losses and parameters (same random draws);
+    sac2 has two Q networks, which run under vmap."""
     import torch._inductor.config as inductor_config
 
-    modules = ["sac-rbf", "reinforce-rbf"]
+    modules = ["sac2-rbf", "reinforce-rbf"]
     torch.manual_seed(0)
     eager, transitions, sequences = _setup(modules, bc_coef=0.5)
     torch.manual_seed(0)

@@ -71,6 +71,27 @@ def test_sac_bc0_equals_torchrl_sac(version, preset, num_q):
     assert out["loss_bc"].item() == 0.0
 
 
+@pytest.mark.filterwarnings("ignore")
+def test_sac_with_two_q_networks_compiles_whole():
+    """``torch.compile`` of the whole loss (as torchrl's compiled recipes do) traces the
+    vmap over the stacked Q networks, and gives the eager loss and gradients."""
+    import torch._inductor.config as inductor_config
+
+    torch.manual_seed(0)
+    obs, spec = 17, Bounded(-1.0, 1.0, (6,))  # HalfCheetah's sizes
+    loss = SACBCLoss(make_actor("RBF", "stochastic", obs, spec), make_critic("RBF", "Q", obs, 6), num_qvalue_nets=2)
+    compiled = torch.compile(loss)
+    data = transitions(obs=obs, spec=spec)
+    t_eager, g_eager, _ = _loss_terms_and_grads(loss, data)
+    with inductor_config.patch(fallback_random=True):  # the same random numbers as eager
+        torch.manual_seed(1)
+        out = compiled(data.clone())
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    g_comp = torch.autograd.grad(total, [p for p in loss.parameters() if p.requires_grad], allow_unused=True)
+    t_comp = {k: v.detach() for k, v in out.items() if k.startswith("loss_") and k != "loss_bc"}
+    _assert_same(t_comp, g_comp, t_eager, g_eager)
+
+
 def test_sac_bc0_equals_torchrl_sac_v2_state_dependent_std():
     from crail_torchrl.modules import StateDependentActor
     from crail_torchrl.networks import make_approximator

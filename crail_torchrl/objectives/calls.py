@@ -6,7 +6,8 @@ for the targets that ``SoftUpdate`` updates). The losses of this package
 evaluate a network with a given set of parameters through tensordict's public
 ``params.to_module(module)`` and call the wrapped ``nn.Module`` on tensors,
 skipping the TensorDict wrapper on the hot path. Ensembles of Q networks
-(stacked parameters, leading dim ``n``) run under ``torch.vmap``.
+(stacked parameters, leading dim ``n``) run under ``torch.vmap`` of
+``torch.func.functional_call``.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from typing import Mapping
 
 import torch
 import torch.nn.functional as F
+from torch.func import functional_call
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
@@ -99,15 +101,25 @@ def call_ensemble(module, params: TensorDictBase, inputs: Mapping[NestedKey, tor
     """
     n = params.batch_size[0]
     if n == 1:
-        one = {k: v[0] for k, v in inputs.items()} if batched_inputs else inputs
-        return call(module, params[0], one).unsqueeze(0)
+        first = {k: v[0] for k, v in inputs.items()} if batched_inputs else inputs
+        return call(module, params[0], first).unsqueeze(0)
     keys = list(inputs)
+    flat = dict(params.flatten_keys(".").items())
+    direct = isinstance(module, TensorDictModule) and len(module.out_keys) == 1 and all(k.startswith("module.") for k in flat)
+    if direct:  # the wrapped nn.Module on tensors, as _forward does
+        flat = {k[len("module."):]: v for k, v in flat.items()}
 
-    def one(p, *values):
-        return call(module, p, dict(zip(keys, values)))
+    def one(p: dict[str, torch.Tensor], *values: torch.Tensor) -> torch.Tensor:
+        by_key = dict(zip(keys, values))
+        if direct:
+            return functional_call(module.module, p, tuple(by_key[k] for k in module.in_keys))
+        td = TensorDict(by_key, batch_size=values[0].shape[:-1])
+        return functional_call(module, p, (td,)).get(module.out_keys[0])
 
+    # torch.func.functional_call under vmap (torch's model-ensembling recipe), which
+    # torch.compile traces; a parameter swap inside vmap does not compile
     dims = (0,) + ((0,) if batched_inputs else (None,)) * len(keys)
-    return torch.vmap(one, in_dims=dims)(params, *(inputs[k] for k in keys))
+    return torch.vmap(one, in_dims=dims)(flat, *(inputs[k] for k in keys))
 
 
 def tanh_normal_rsample(loc: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
