@@ -185,7 +185,8 @@ def run_bases(args) -> None:
     xa = torch.cat([fit_half["observation"], fit_half["action"]], -1)
     xt = torch.cat([test_half["observation"], test_half["action"]], -1)
     print(f"\nQ networks ({obs_dim}+{act_dim} inputs); readouts fitted on a random half of the held-out "
-          f"initial-policy frames, measured on the other half. R2 r: reward r(x, u); R2 u: the action-only target -||u - 0.5||^2; cos: mean "
+          f"initial-policy frames, measured on the other half. R2 r: reward r(x, u); "
+          f"R2 u: the action-only target -||u - 0.5||^2; cos: mean "
           f"cosine of that readout's d Q / d u (ridge 1e-2) with the true gradient -2 (u - 0.5)")
     print(f"{'inputs':<30}{'exp(H)':>8}{'b>0.01':>8}{'R2 r':>7}{'R2 u':>7}{'cos':>7}")
     for name, (kw, dims) in q_opts.items():
@@ -247,7 +248,8 @@ def train_one(args, lr: float, seed: int) -> dict:
     collector.shutdown()
     ret = episode_return(module.actor, seed + 1000, episodes=args.eval_episodes)
     last = train_returns[-3:]
-    return {"checks": checks, "return": ret, "train": sum(last) / len(last) if last else float("nan"), "updates": module.num_updates, "fitted": fitted,
+    return {"checks": checks, "return": ret, "train": sum(last) / len(last) if last else float("nan"),
+            "updates": module.num_updates, "fitted": fitted,
             "ms_per_update": 1e3 * t_update / max(module.num_updates, 1), "seconds": time.perf_counter() - t0}
 
 

@@ -116,7 +116,8 @@ def main():
                 meta = (run / "run.json").read_text()
                 curve = "mixture" if '"label": "crail"' in meta or '"label": "clis"' in meta else None
                 evals = run / "logs" / "scalars" / "eval"
-                path = evals / "mixture" / "return.csv" if curve else next(p for p in evals.glob("*/return.csv") if p.parent.name != "mixture")
+                path = (evals / "mixture" / "return.csv" if curve
+                        else next(p for p in evals.glob("*/return.csv") if p.parent.name != "mixture"))
                 print(f"{task} {run.name} return at {frame}: {value_at(path, frame)}")
 
 

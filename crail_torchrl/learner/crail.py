@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import warnings
-from typing import Mapping, Sequence
+from typing import Mapping, Sequence, TypeVar
 
 import torch
 from tensordict import TensorDictBase
@@ -65,8 +65,12 @@ def step_sizes(lr: Mapping[str, float] | None = None) -> dict[str, float]:
     return {**merged, **lr}
 
 
-def step_size(lrs: Mapping[str, float], algorithm: str, preset: str) -> float:
-    """The step size of module ``algorithm-preset``: its own entry, else its algorithm's."""
+_Entry = TypeVar("_Entry")
+
+
+def step_size(lrs: Mapping[str, _Entry], algorithm: str, preset: str) -> _Entry:
+    """The entry of module ``algorithm-preset`` in a table keyed like ``lr`` (step sizes,
+    gradient clips): its own entry, else its algorithm's."""
     return lrs.get(f"{algorithm}-{preset.lower()}", lrs[algorithm])
 
 
@@ -211,7 +215,7 @@ class CRAIL:
         sac2_kwargs = {**SAC2_DEFAULTS, "mixing_value": mixing_value, **(sac2_kwargs or {})}
         reinforce_kwargs = dict(reinforce_kwargs or {})
         act_dim = action_spec.shape[-1]
-        learning = []
+        learning: list[LearningModule] = []
         for description in modules:
             algorithm, preset = parse_module(description)
             name = f"{algorithm}_{preset.lower()}"

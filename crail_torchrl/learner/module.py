@@ -108,17 +108,17 @@ class LearningModule:
                 raise NonFiniteLossError(self.name, term, out[term].detach())
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
-        grad_norm = None
-        if self.max_grad_norm is not None:  # the norm before clipping, logged with the fraction clipped
-            grad_norm = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.max_grad_norm).detach()
+        grad_norm, clip = None, self.max_grad_norm
+        if clip is not None:  # the norm before clipping, logged with the fraction clipped
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), clip).detach()
         self.optimizer.step()
         if self.target_updater is not None:
             self.target_updater.step()
         self.num_updates += 1
         out = out.detach()
-        if grad_norm is not None:
+        if grad_norm is not None and clip is not None:
             out.set("grad_norm", grad_norm)
-            out.set("grad_clipped", (grad_norm > self.max_grad_norm).float())
+            out.set("grad_clipped", (grad_norm > clip).float())
         if self.algorithm == "fixed":
             out = out.exclude("loss_actor", "loss_bc")
         return out

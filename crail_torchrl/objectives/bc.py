@@ -22,6 +22,8 @@ The targets come from one of two places:
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -66,7 +68,13 @@ def actor_log_density_and_params(actor, tensordict: TensorDictBase, action: torc
     return dist.log_prob(action.clamp(-1 + ACTION_EPS, 1 - ACTION_EPS)), None
 
 
-class BehaviourCloningMixin:
+if TYPE_CHECKING:  # what the mixin reads from the LossModule it is mixed into
+    from torchrl.objectives import LossModule as _LossBase
+else:
+    _LossBase = object
+
+
+class BehaviourCloningMixin(_LossBase):
     """Adds the BC term to a ``LossModule``; the one place it is implemented.
 
     A loss that mixes this in calls :meth:`_init_bc` in its constructor and
@@ -77,6 +85,10 @@ class BehaviourCloningMixin:
     # torchrl's convention: ``loss.bc_coef = 0.05`` writes into the registered buffer in place
     # (device and dtype kept), so a schedule can change it during training and checkpoints save it
     _schedulable_buffers = frozenset({"bc_coef"})
+    bc_coef: torch.Tensor
+    tensor_keys: Any
+    actor_network: Any
+    actor_network_params: Any
 
     def _init_bc(self, bc_coef: float, behaviour_policy: TensorDictModuleBase | None, bc_num_samples: int) -> None:
         self.register_buffer("bc_coef", torch.tensor(check_coef("bc_coef", bc_coef)))
@@ -167,7 +179,8 @@ class BehaviourCloningMixin:
         """
         action, behaviour_log_prob = self._bc_targets(states)
         if dist_params is not None:
-            log_prob = squashed_normal_log_prob(*dist_params, action.detach())
+            loc, scale = dist_params
+            log_prob = squashed_normal_log_prob(loc, scale, action.detach())
         else:
             with actor_params.to_module(actor, preserve_module_state=False):
                 log_prob = actor_log_density(actor, states, action.detach())

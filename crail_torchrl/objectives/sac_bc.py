@@ -191,7 +191,8 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         )
         if target_entropy == "auto":
             spec = getattr(actor_network, "spec", None)
-            spec = spec.get("action", None) if hasattr(spec, "keys") else spec
+            if spec is not None and hasattr(spec, "keys"):
+                spec = spec.get("action", None)
             if spec is None:
                 raise ValueError("target_entropy='auto' needs an actor with an action spec; pass target_entropy=.")
             target_entropy = -float(spec.shape[-1:].numel())
@@ -210,7 +211,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         out = [keys.action, ("next", keys.reward), ("next", keys.done), ("next", keys.terminated),
                *actor_in, *(("next", k) for k in actor_in), *self._obs_keys(self.qvalue_network)]
         if self.version == 1:
-            out += [*self.value_network.in_keys, *(("next", k) for k in self.value_network.in_keys)]
+            out += [*self._value_in_keys, *(("next", k) for k in self._value_in_keys)]
         return list(dict.fromkeys(out))
 
     @property
@@ -225,6 +226,12 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
     def alpha(self) -> torch.Tensor:
         """The current temperature (detached)."""
         return self.log_alpha.detach().clamp(*self.log_alpha_bounds).exp()
+
+    @property
+    def _value_in_keys(self) -> list:
+        """The V network's in_keys (v1), or none (v2)."""
+        network = self.value_network if self.version == 1 else None  # v2 has no value_network attribute
+        return [] if network is None else list(network.in_keys)
 
     def _obs_keys(self, qnet) -> list:
         return [k for k in qnet.in_keys if k != self.tensor_keys.action]
@@ -257,8 +264,8 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
     # ------------------------------------------------------------ the loss
     def required_keys(self) -> list:
         keys, actor_in, q_obs = self.tensor_keys, self.actor_network.in_keys, self._obs_keys(self.qvalue_network)
-        state = list(dict.fromkeys([*actor_in, *q_obs, *(self.value_network.in_keys if self.version == 1 else ())]))
-        following = self.value_network.in_keys if self.version == 1 else dict.fromkeys([*actor_in, *q_obs])
+        state = list(dict.fromkeys([*actor_in, *q_obs, *self._value_in_keys]))
+        following = self._value_in_keys if self.version == 1 else dict.fromkeys([*actor_in, *q_obs])
         return [*state, keys.action, ("next", keys.reward), ("next", keys.terminated), *(("next", k) for k in following)]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -266,7 +273,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         keys, owner = self.tensor_keys, type(self).__name__
         actor_in = self.actor_network.in_keys
         q_obs_keys = self._obs_keys(self.qvalue_network)
-        state_keys = list(dict.fromkeys([*actor_in, *q_obs_keys, *(self.value_network.in_keys if self.version == 1 else ())]))
+        state_keys = list(dict.fromkeys([*actor_in, *q_obs_keys, *self._value_in_keys]))
         x = {k: read(tensordict, k, owner) for k in state_keys}
         u = read(tensordict, keys.action, owner)
         reward = read(tensordict, ("next", keys.reward), owner).squeeze(-1)
@@ -278,7 +285,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         # Eq. 13: the soft Bellman target
         with torch.no_grad():
             if self.version == 1:
-                next_x = {k: read(tensordict, ("next", k), owner) for k in self.value_network.in_keys}
+                next_x = {k: read(tensordict, ("next", k), owner) for k in self._value_in_keys}
                 next_v = call(self.value_network, self.target_value_network_params, next_x).squeeze(-1)
             else:
                 next_x = {k: read(tensordict, ("next", k), owner) for k in dict.fromkeys([*actor_in, *q_obs_keys])}
@@ -303,7 +310,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
 
         # Eq. 14: V against the soft value of a fresh action, with the target Q networks
         if self.version == 1:
-            pred_v = call(self.bound("value_network"), None, {k: x[k] for k in self.value_network.in_keys})
+            pred_v = call(self.bound("value_network"), None, {k: x[k] for k in self._value_in_keys})
             with torch.no_grad():  # the detached actor
                 if dist_params is None:
                     v_u, v_log_prob, _ = self._sample(self.actor_network_params, x)
@@ -348,7 +355,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         entropy at replay states; nothing is taken out before the first update).
         """
         if self.version == 1:
-            value = call(self.bound("value_network"), None, {k: tensordict.get(k) for k in self.value_network.in_keys})
+            value = call(self.bound("value_network"), None, {k: tensordict.get(k) for k in self._value_in_keys})
         else:
             x = {k: tensordict.get(k) for k in dict.fromkeys([*self.actor_network.in_keys, *self._obs_keys(self.qvalue_network)])}
             q_obs = {k: x[k] for k in self._obs_keys(self.qvalue_network)}
@@ -364,7 +371,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
     def state_value_network(self) -> LossStateValue:
         """A TensorDict module writing ``"state_value"`` = :meth:`state_value`, for the mixture."""
         if self.version == 1:
-            keys = self.value_network.in_keys
+            keys = self._value_in_keys
         else:
             keys = list(dict.fromkeys([*self.actor_network.in_keys, *self._obs_keys(self.qvalue_network)]))
         return LossStateValue(self, keys)

@@ -5,7 +5,7 @@ import itertools
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase
 
 __all__ = ["LossStateValue", "shares_tensors"]
 
