@@ -6,9 +6,12 @@ in one process, so machine noise hits both; we print medians and the ratio.
 
     python bench/bench_losses.py --batch 256 --reps 50
 
+    python bench/bench_losses.py --reps 50 --compile   # also both NN x SAC losses compiled
+
 Targets: SACBCLoss at bc_coef=0 at least 1.8x faster than torchrl's SACLoss
-with the same number of Q networks (1 and 2), eagerly, and at least 50 % of the
-float32 matmul peak measured in the same run.
+with the same number of Q networks (1 and 2) eagerly and 2.2x compiled, and at
+least 50 % (eager) and 60 % (compiled) of the float32 matmul peak measured in
+the same run.
 It also prints the achieved GFLOP/s of the NN x SAC update (FLOPs counted by
 ``torch.utils.flop_counter``) against the float32 matmul peak measured in the
 same run at the paper's layer sizes.
@@ -27,6 +30,7 @@ from torchrl.data import Bounded
 from torchrl.objectives import DDPGLoss, SACLoss
 
 from crail_torchrl.modules import make_actor, make_critic
+from crail_torchrl.learner.module import compile_per_instance
 from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
 
 warnings.filterwarnings("ignore")
@@ -50,17 +54,27 @@ def batch(n: int) -> TensorDict:
     )
 
 
-def make_update(loss):
-    opt = torch.optim.Adam(loss.parameters(), lr=1e-4, fused=True)  # the same fused Adam for every side
+class Update:
+    """One update of ``loss``: its summed ``loss_*`` terms (compiled whole with ``compile=True``),
+    backward, one fused Adam step (the same optimiser for every side)."""
 
-    def update(data):
-        out = loss(data)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad(set_to_none=True)
+    def __init__(self, loss, compile: bool = False):
+        self.loss = loss
+        self.opt = torch.optim.Adam(loss.parameters(), lr=1e-4, fused=True)
+        self.total = compile_per_instance(self._total) if compile else self._total
+
+    def _total(self, data):
+        out = self.loss(data)
+        return sum(v for k, v in out.items() if k.startswith("loss_"))
+
+    def __call__(self, data):
+        total = self.total(data)
+        self.opt.zero_grad(set_to_none=True)
         total.backward()
-        opt.step()
+        self.opt.step()
 
-    return update
+
+make_update = Update
 
 
 def time_pair(fns: dict, data, reps: int, warmup: int = 5) -> dict:
@@ -114,7 +128,7 @@ def update_flops(update, data) -> int:
             return out
 
     with Count():
-        update(data.clone())
+        update(data.clone() if hasattr(data, "clone") else data)
     return Count.total
 
 
@@ -123,31 +137,41 @@ def main():
     parser.add_argument("--batch", type=int, default=256, help="transitions per update")
     parser.add_argument("--reps", type=int, default=50, help="timed updates per loss")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--compile", action="store_true", help="also time both NN x SAC losses under torch.compile")
     parser.add_argument("--keep-denormals", action="store_true", help="do not flush denormal floats to zero")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(not args.keep_denormals)  # as the recipe does
     torch.manual_seed(0)
     data = batch(args.batch)
-    rows, flops = [], {}
+    rows, flops, compiled = [], {}, []
     for preset in ("NN", "RBF"):
         actor = make_actor(preset, "stochastic", OBS, SPEC)
         q, v = make_critic(preset, "Q", OBS, ACT), make_critic(preset, "V", OBS)
         behaviour = make_actor(preset, "stochastic", OBS, SPEC)
         for version, vnet in (("v1", v), ("v2", None)):
             for nq in (1, 2):  # the paper's one Q network, torchrl's default two
-                nets = lambda: (copy.deepcopy(actor), copy.deepcopy(q), copy.deepcopy(vnet))  # noqa: E731
+                def nets(actor=actor, q=q, vnet=vnet):  # fresh copies of the same networks, for each side
+                    return copy.deepcopy(actor), copy.deepcopy(q), copy.deepcopy(vnet)
+
                 fns = {
                     "torchrl": make_update(SACLoss(*nets(), num_qvalue_nets=nq)),
                     "ours_bc0": make_update(SACBCLoss(*nets(), num_qvalue_nets=nq, bc_coef=0.0)),
                     "ours_bc1": make_update(SACBCLoss(*nets(), num_qvalue_nets=nq, bc_coef=1.0, behaviour_policy=behaviour)),
                 }
+                if args.compile and preset == "NN":  # the whole loss under torch.compile, each side
+                    fns["torchrl_c"] = make_update(SACLoss(*nets(), num_qvalue_nets=nq), compile=True)
+                    fns["ours_c"] = make_update(SACBCLoss(*nets(), num_qvalue_nets=nq, bc_coef=0.0), compile=True)
                 t = time_pair(fns, data, args.reps)
                 rows.append((f"SAC {version} {preset} Q{nq}", t["torchrl"], t["ours_bc0"], t["ours_bc1"]))
+                if "ours_c" in t:
+                    compiled.append((f"SAC {version} {preset} Q{nq}", t["torchrl"], t["torchrl_c"], t["ours_c"]))
                 if preset == "NN":  # FLOPs counted on torchrl's computation
-                    flops[f"{version} Q{nq}"] = (update_flops(fns["torchrl"], data), t["torchrl"], t["ours_bc0"])
+                    flops[f"{version} Q{nq}"] = (update_flops(fns["torchrl"], data), t["torchrl"], t["ours_bc0"], t.get("ours_c"))
         dactor = make_actor(preset, "deterministic", OBS, SPEC)
-        nets = lambda: (copy.deepcopy(dactor), copy.deepcopy(q))  # noqa: E731
+        def nets(dactor=dactor, q=q):
+            return copy.deepcopy(dactor), copy.deepcopy(q)
+
         fns = {
             "torchrl": make_update(DDPGLoss(*nets())),
             "ours_bc0": make_update(DDPGBCLoss(*nets(), bc_coef=0.0)),
@@ -165,13 +189,21 @@ def main():
         rows.append((f"ISReinforce {preset}", float("nan"), t["ours_bc0"], t["ours_bc1"]))
 
     print(f"batch {args.batch}, {args.reps} interleaved reps, {args.threads} thread(s), torch {torch.__version__}")
+    print("ratio: ours / torchrl time (below 1: ours is faster; 1 / ratio is the speed-up)")
     print(f"{'loss':<20}{'torchrl ms':>11}{'ours bc=0':>11}{'ratio':>8}{'ours bc=1':>11}{'ratio':>8}")
     for name, ref, bc0, bc1 in rows:
         print(f"{name:<20}{ref:>11.2f}{bc0:>11.2f}{bc0 / ref:>8.3f}{bc1:>11.2f}{bc1 / ref:>8.3f}")
+    if compiled:
+        print("\ncompiled (torch.compile of the whole loss; speed-up of ours against torchrl's eager and compiled loss)")
+        print(f"{'loss':<20}{'torchrl ms':>11}{'compiled':>10}{'ours c.':>10}{'vs eager':>10}{'vs comp.':>10}")
+        for name, ref, ref_c, ours_c in compiled:
+            print(f"{name:<20}{ref:>11.2f}{ref_c:>10.2f}{ours_c:>10.2f}{ref / ours_c:>9.2f}x{ref_c / ours_c:>9.2f}x")
     peak = matmul_peak_gflops()
     print("\nfloat32 matmul peak: " + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in peak.items()))
-    for version, (n, ms_ref, ms) in flops.items():
-        for who, t in (("torchrl", ms_ref), ("ours bc=0", ms)):
+    for version, (n, ms_ref, ms, ms_c) in flops.items():
+        for who, t in (("torchrl", ms_ref), ("ours bc=0", ms), ("ours compiled", ms_c)):
+            if t is None:
+                continue
             achieved = n / (t / 1e3) / 1e9
             print(f"NN x SAC {version} update, {who}: {n / 1e9:.2f} GFLOP (torchrl's), {t:.2f} ms -> {achieved:.0f} GFLOP/s "
                   f"= {achieved / peak['256x400x300']:.0%} of the matmul peak at 256x400x300")

@@ -9,9 +9,11 @@ the same run, for the ratio.
 
     python bench/bench_scaling.py --frames 300 --updates-per-frame 1
     python bench/bench_scaling.py --frames 300 --compile   # also torch.compile ours and the reference
+    python bench/bench_scaling.py --modules 6 --seq-len 300 --compile --update-reps 20   # and one update alone
 
 Targets: the six-module loop (T = 300, 1 update per step) costs at most 2.3x the single-module torchrl
-SAC loop per env step eagerly, and at most 2.0x compiled.
+SAC loop per env step eagerly, and at most 2.0x compiled; the six-module update, compiled, reaches
+at least 50 % of the float32 matmul peak over its counted FLOPs.
 """
 from __future__ import annotations
 
@@ -45,6 +47,34 @@ def crail_loop(m: int, args, compile: bool = False) -> float:
         crail.update(transitions.sample(), sample_sequences(sequences) if crail.needs("sequences") else None)
 
     return _loop(env, crail.mixture, transitions, update, args)
+
+
+def update_throughput(m: int, args) -> dict[str, float]:
+    """One update of M modules alone: its FLOPs (counted at dispatch), and its median ms eager
+    and, with ``--compile``, compiled, interleaved on the same batches."""
+    from bench_losses import update_flops
+
+    env = make_env("halfcheetah", seed=0)
+    learners = {"eager": False, **({"compiled": True} if args.compile else {})}
+    crails = {k: CRAIL.build(list(SUBSETS[m]), 17, env.full_action_spec["action"], beta=0.05, bc_coef=0.1,
+                             seq_len=args.seq_len, compile=c) for k, c in learners.items()}
+    transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len)
+    collector = Collector(env, crails["eager"].mixture, frames_per_batch=args.frames_per_batch, total_frames=args.warmup)
+    for data in collector:
+        transitions.extend(data.reshape(-1))
+    collector.shutdown()
+    batches = [(transitions.sample(), sample_sequences(sequences)) for _ in range(4)]
+    flops = update_flops(lambda b: crails["eager"].update(*b), batches[0])
+    times = {k: [] for k in crails}
+    for _ in range(2):  # untimed: compilation
+        for c in crails.values():
+            c.update(*batches[0])
+    for i in range(args.update_reps):
+        for k, c in crails.items():
+            t0 = time.perf_counter()
+            c.update(*batches[i % len(batches)])
+            times[k].append(time.perf_counter() - t0)
+    return {"gflop": flops / 1e9, **{k: median(v) * 1e3 for k, v in times.items()}}
 
 
 def torchrl_sac_loop(args, compile: bool = False) -> float:
@@ -110,6 +140,8 @@ def main():
     parser.add_argument("--compile", action="store_true", help="also run our loop with compile=True")
     parser.add_argument("--compile-reference", action="store_true", help="also run the torchrl loop with a compiled loss")
     parser.add_argument("--rounds", type=int, default=1, help="repeats; each run is paired with a reference run next to it")
+    parser.add_argument("--update-reps", type=int, default=0,
+                        help="also time this many updates of the largest M alone, against the matmul peak")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(not args.keep_denormals)  # as the recipe does
@@ -138,6 +170,18 @@ def main():
     for (m, compiled), r in ratios.items():
         print(f"{m:>3}  {', '.join(SUBSETS[m]):<62}{'yes' if compiled else 'no':>9}{median(sps[m, compiled]):>9.1f}"
               f"{median(r):>17.2f}x ({min(r):.2f} to {max(r):.2f})")
+    if args.update_reps:
+        from bench_losses import matmul_peak_gflops
+
+        m = max(args.modules)
+        u = update_throughput(m, args)
+        peak = matmul_peak_gflops()["256x400x300"]
+        print(f"\none update of the {m} modules, alone ({args.update_reps} interleaved reps, median); "
+              f"float32 matmul peak at 256x400x300 in this run: {peak:.0f} GFLOP/s")
+        for k, ms in u.items():
+            if k != "gflop":
+                achieved = u["gflop"] / (ms / 1e3)
+                print(f"  {k:<9} {u['gflop']:.2f} GFLOP, {ms:.1f} ms -> {achieved:.0f} GFLOP/s = {achieved / peak:.0%} of the peak")
 
 
 if __name__ == "__main__":
