@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import warnings
-from typing import Mapping, Sequence, TypeVar
+from typing import Any, Mapping, Sequence, TypeVar, overload
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
@@ -94,7 +95,7 @@ def _check_module_keys(name: str, table: Mapping) -> None:
         )
 
 
-def _check_clip(name: str, value):
+def _check_clip(name: str, value: float | None) -> float | None:
     if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0):
         raise ValueError(f"{name} must be a number > 0 or None (no clipping), got {value!r}.")
     return None if value is None else float(value)
@@ -119,7 +120,9 @@ class CRAIL:
         seq_len (int): T, the sequence length of the REINFORCE data.
     """
 
-    def __init__(self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int, compile: bool = False):
+    def __init__(
+        self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int, compile: bool = False
+    ) -> None:
         self.modules = {m.name: m for m in modules}
         self.mixture = mixture
         self.seq_len = int(seq_len)
@@ -319,7 +322,7 @@ class CRAIL:
         return any(isinstance(sub, NormalizedRBF) for net in networks if net is not None for sub in net.modules())
 
     @torch.no_grad()
-    def fit_rbf_inputs(self, batch: TensorDictBase, **kwargs) -> list[str]:
+    def fit_rbf_inputs(self, batch: TensorDictBase, **kwargs: Any) -> list[str]:
         """Fits the input standardisation of every RBF network of every module from replay data.
 
         Call it once, after a warm-up and before the first update: the RBF
@@ -361,8 +364,20 @@ class CRAIL:
                 out[name] = self.update_module(name, batch)
         return out
 
+    @overload
+    def add_bc_targets(self, batch: TensorDictBase | None, data: str) -> TensorDictBase | None: ...
+
+    @overload
+    def add_bc_targets(
+        self, batch: list[TensorDictBase | None] | tuple[TensorDictBase | None, ...], data: Sequence[str]
+    ) -> list[TensorDictBase | None]: ...
+
     @torch.no_grad()
-    def add_bc_targets(self, batch, data):
+    def add_bc_targets(
+        self,
+        batch: TensorDictBase | None | list[TensorDictBase | None] | tuple[TensorDictBase | None, ...],
+        data: Any,
+    ) -> TensorDictBase | None | list[TensorDictBase | None]:
         """Samples u ~ pi_bar once at the states of ``batch``, for every loss that trains on it.
 
         One sample serves all the modules that share the batch (each BC
@@ -403,17 +418,17 @@ class CRAIL:
         return out
 
     @staticmethod
-    def _states(sampler, batch: TensorDictBase) -> TensorDictBase:
+    def _states(sampler: TensorDictModuleBase, batch: TensorDictBase) -> TensorDictBase:
         return batch.select(*sampler.in_keys, strict=False).reshape(-1)  # new containers: the batch is not written to
 
     @staticmethod
-    def _set_bc_targets(batch: TensorDictBase, keys, action: torch.Tensor, log_prob: torch.Tensor) -> TensorDictBase:
+    def _set_bc_targets(batch: TensorDictBase, keys: Any, action: torch.Tensor, log_prob: torch.Tensor) -> TensorDictBase:
         batch = batch.clone(False)
         batch.set(keys.bc_action, action.reshape(*batch.shape, *action.shape[1:]))
         batch.set(keys.bc_log_prob, log_prob.reshape(batch.shape))
         return batch
 
-    def _sample_behaviour(self, sampler, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    def _sample_behaviour(self, sampler: TensorDictModuleBase, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         with set_exploration_type(ExplorationType.RANDOM):
             td = sampler(td)
         return td.get("action"), td.get("action_log_prob")

@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import types
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives import LossModule, SoftUpdate
 
 __all__ = ["ALGORITHMS", "LearningModule", "NonFiniteLossError", "compile_per_instance"]
@@ -14,7 +16,7 @@ __all__ = ["ALGORITHMS", "LearningModule", "NonFiniteLossError", "compile_per_in
 ALGORITHMS = {"sac": "transitions", "sac2": "transitions", "dpg": "transitions", "reinforce": "sequences", "fixed": "sequences"}
 
 
-def compile_per_instance(method):
+def compile_per_instance(method: Any) -> Callable[..., Any]:
     """``torch.compile`` of a bound method, with a compile cache of its own.
 
     ``torch.compile`` caches by code object, which all instances share: six
@@ -30,7 +32,7 @@ def compile_per_instance(method):
 class NonFiniteLossError(FloatingPointError):
     """A loss term of a module is NaN or infinite; raised before any parameter changes."""
 
-    def __init__(self, module: str, term: str, value: torch.Tensor):
+    def __init__(self, module: str, term: str, value: torch.Tensor) -> None:
         self.module, self.term = module, term
         super().__init__(
             f"module {module!r}: {term} = {value.item() if value.numel() == 1 else value} is not finite; "
@@ -70,7 +72,7 @@ class LearningModule:
     compile: bool = False
     num_updates: int = field(default=0)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"Unknown algorithm {self.algorithm!r}; valid algorithms: {list(ALGORITHMS)}.")
         self._losses = compile_per_instance(self._loss_terms) if self.compile else self._loss_terms
@@ -81,7 +83,7 @@ class LearningModule:
         return ALGORITHMS[self.algorithm]
 
     @property
-    def value_network(self):
+    def value_network(self) -> TensorDictModuleBase:
         """The TensorDict module writing this module's V_i(x), read by the mixture (Eq. 2)."""
         return self.loss.state_value_network()
 

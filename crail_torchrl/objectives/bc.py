@@ -35,16 +35,16 @@ from crail_torchrl.utils import check_coef
 __all__ = ["BehaviourCloningMixin", "actor_log_density", "actor_log_density_and_params", "check_coef"]
 
 
-def _refresh_bc_active(loss, incompatible_keys) -> None:
+def _refresh_bc_active(loss: BehaviourCloningMixin, incompatible_keys: Any) -> None:
     loss.__dict__["_bc_active"] = loss.bc_coef.item() > 0  # bc_coef was restored in place
 
 
-def _keep_bc_coef_if_absent(loss, state_dict, prefix, *args) -> None:
+def _keep_bc_coef_if_absent(loss: BehaviourCloningMixin, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
     """A state dict saved when ``bc_coef`` was a plain attribute (not saved): keep the current value."""
     state_dict.setdefault(prefix + "bc_coef", loss.bc_coef.detach().clone())
 
 
-def actor_log_density(actor, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+def actor_log_density(actor: TensorDictModuleBase, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
     """``log pi(u|x)`` of ``actor`` at ``action``.
 
     ``action`` may carry extra leading sample dimensions ``[K, *batch, d]``;
@@ -56,7 +56,9 @@ def actor_log_density(actor, tensordict: TensorDictBase, action: torch.Tensor) -
     return actor_log_density_and_params(actor, tensordict, action)[0]
 
 
-def actor_log_density_and_params(actor, tensordict: TensorDictBase, action: torch.Tensor):
+def actor_log_density_and_params(
+    actor: TensorDictModuleBase, tensordict: TensorDictBase, action: torch.Tensor
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor | float] | None]:
     """:func:`actor_log_density` and the actor's pre-tanh ``(loc, scale)``, flattened to
     ``[N, d]`` for the BC term (``None`` for an actor without ``dist_params``)."""
     if hasattr(actor, "dist_params"):
@@ -100,7 +102,7 @@ class BehaviourCloningMixin(_LossBase):
         self.bc_num_samples = int(bc_num_samples)
         self.set_behaviour_policy(behaviour_policy)
 
-    def __setattr__(self, name, value) -> None:
+    def __setattr__(self, name: str, value: Any) -> None:
         if name == "behaviour_policy":  # a module assigned here must not become a submodule of the loss
             self.set_behaviour_policy(value)
             return
@@ -115,7 +117,7 @@ class BehaviourCloningMixin(_LossBase):
         return self.__dict__.get("_bc_active", False)
 
     @property
-    def behaviour_policy(self):
+    def behaviour_policy(self) -> TensorDictModuleBase | None:
         """The module the BC targets are sampled from (``None``: read them from the batch).
 
         Assign it (``loss.behaviour_policy = mixture``) or pass it to the constructor; see
@@ -160,7 +162,13 @@ class BehaviourCloningMixin(_LossBase):
             f"in the batch."
         )
 
-    def bc_term(self, states: TensorDictBase, actor, actor_params, dist_params=None) -> dict[str, torch.Tensor]:
+    def bc_term(
+        self,
+        states: TensorDictBase,
+        actor: TensorDictModuleBase,
+        actor_params: TensorDictBase,
+        dist_params: tuple[torch.Tensor, torch.Tensor | float] | None = None,
+    ) -> dict[str, torch.Tensor]:
         """The weighted BC loss and its diagnostics.
 
         Args:
@@ -194,7 +202,9 @@ class BehaviourCloningMixin(_LossBase):
         out["loss_bc"] = self.bc_coef * kl
         return out
 
-    def add_bc_term(self, out: TensorDictBase, states: TensorDictBase, dist_params=None) -> TensorDictBase:
+    def add_bc_term(
+        self, out: TensorDictBase, states: TensorDictBase, dist_params: tuple[torch.Tensor, torch.Tensor | float] | None = None
+    ) -> TensorDictBase:
         """Adds :meth:`bc_term` of the loss's own actor to the loss output ``out``.
 
         With ``bc_coef == 0`` nothing is computed and ``loss_bc`` is a constant 0,
@@ -203,7 +213,12 @@ class BehaviourCloningMixin(_LossBase):
         out.update(self.bc_outputs(states, dist_params, out["loss_actor"].device))
         return out
 
-    def bc_outputs(self, states: TensorDictBase, dist_params=None, device=None) -> dict[str, torch.Tensor]:
+    def bc_outputs(
+        self,
+        states: TensorDictBase,
+        dist_params: tuple[torch.Tensor, torch.Tensor | float] | None = None,
+        device: torch.device | str | None = None,
+    ) -> dict[str, torch.Tensor]:
         """:meth:`bc_term` of the loss's own actor, or ``{"loss_bc": 0}`` when ``bc_coef == 0``."""
         if self.bc_active:
             return self.bc_term(states, self.actor_network, self.actor_network_params, dist_params)

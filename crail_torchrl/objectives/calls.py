@@ -12,13 +12,13 @@ skipping the TensorDict wrapper on the hot path. Ensembles of Q networks
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import torch
 import torch.nn.functional as F
 from torch.func import functional_call
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 __all__ = ["BoundNetworks", "MissingKeyError", "call", "call_ensemble", "check_loss_function", "distance", "read", "tanh_normal_rsample"]
@@ -26,8 +26,13 @@ __all__ = ["BoundNetworks", "MissingKeyError", "call", "call_ensemble", "check_l
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
 
+if TYPE_CHECKING:  # what the mixin reads from the LossModule it is mixed into
+    from torchrl.objectives import LossModule as _LossBase
+else:
+    _LossBase = object
 
-class BoundNetworks:
+
+class BoundNetworks(_LossBase):
     """Lets a ``LossModule`` call its online networks directly, without swapping parameters.
 
     ``convert_to_functional`` keeps the network a user passed and builds its
@@ -42,7 +47,7 @@ class BoundNetworks:
 
     online_networks: tuple[str, ...] = ()
 
-    def bound(self, name: str):
+    def bound(self, name: str) -> Any:
         """The network ``name``, holding exactly the tensors of ``<name>_params``."""
         if not self.__dict__.get("_networks_bound", False):
             for network in self.online_networks:
@@ -50,11 +55,11 @@ class BoundNetworks:
             self.__dict__["_networks_bound"] = True
         return getattr(self, name)
 
-    def _apply(self, *args, **kwargs):
+    def _apply(self, *args: Any, **kwargs: Any) -> Any:
         self.__dict__.pop("_networks_bound", None)
         return super()._apply(*args, **kwargs)
 
-    def __setstate__(self, state):
+    def __setstate__(self, state: dict[str, Any]) -> None:
         state.pop("_networks_bound", None)
         super().__setstate__(state)
 
@@ -78,14 +83,14 @@ def read(tensordict: TensorDictBase, key: NestedKey, owner: str) -> torch.Tensor
     return value
 
 
-def _forward(module, inputs: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
+def _forward(module: TensorDictModuleBase, inputs: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
     if isinstance(module, TensorDictModule) and len(module.out_keys) == 1:
         return module.module(*(inputs[k] for k in module.in_keys))
     td = TensorDict({k: inputs[k] for k in module.in_keys}, batch_size=next(iter(inputs.values())).shape[:-1])
     return module(td).get(module.out_keys[0])
 
 
-def call(module, params: TensorDictBase | None, inputs: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
+def call(module: TensorDictModuleBase, params: TensorDictBase | None, inputs: Mapping[NestedKey, torch.Tensor]) -> torch.Tensor:
     """The single output of ``module`` at ``inputs`` (its in_keys -> tensors), with ``params``
     (``None``: the module's own)."""
     if params is None:
@@ -94,7 +99,9 @@ def call(module, params: TensorDictBase | None, inputs: Mapping[NestedKey, torch
         return _forward(module, inputs)
 
 
-def call_ensemble(module, params: TensorDictBase, inputs: Mapping[NestedKey, torch.Tensor], batched_inputs: bool = False):
+def call_ensemble(
+    module: TensorDictModuleBase, params: TensorDictBase, inputs: Mapping[NestedKey, torch.Tensor], batched_inputs: bool = False
+) -> torch.Tensor:
     """``[n, *batch, out]``: ``module`` under each of the ``n`` stacked parameter sets of ``params``.
 
     ``batched_inputs``: the inputs carry the leading ``n`` too (net ``j`` sees slice ``j``).

@@ -127,7 +127,7 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMi
         bc_coef: float = 0.0,
         behaviour_policy: TensorDictModuleBase | None = None,
         bc_num_samples: int = 1,
-    ):
+    ) -> None:
         super().__init__()
         self.loss_function = check_loss_function(loss_function)
         self.delay_actor, self.delay_value = delay_actor, delay_value
@@ -138,7 +138,7 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMi
 
     # ------------------------------------------------------------ torchrl API
     @property
-    def in_keys(self):
+    def in_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
         obs = self._obs_keys()
         return list(dict.fromkeys([keys.action, ("next", keys.reward), ("next", keys.done), ("next", keys.terminated),
@@ -149,14 +149,14 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMi
         return list(dict.fromkeys([*self.actor_network.in_keys,
                                    *(k for k in self.value_network.in_keys if k != self.tensor_keys.action)]))
 
-    def _act(self, params, x: dict):
+    def _act(self, params: TensorDictBase, x: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(pi(x), pre-tanh loc or None)``: the deterministic action."""
         if params is self.actor_network_params:  # the online actor holds these very tensors
             return self._act_with(self.bound("actor_network"), x)
         with params.to_module(self.actor_network):
             return self._act_with(self.actor_network, x)
 
-    def _act_with(self, actor, x: dict):
+    def _act_with(self, actor: TensorDictModuleBase, x: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
         if hasattr(actor, "dist_params"):
             loc, _ = actor.dist_params(x)
             return torch.tanh(loc), loc
@@ -164,7 +164,7 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMi
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             return actor(td).get(self.tensor_keys.action), None
 
-    def _q(self, params, x: dict, action: torch.Tensor) -> torch.Tensor:
+    def _q(self, params: TensorDictBase, x: dict, action: torch.Tensor) -> torch.Tensor:
         inputs = {k: (action if k == self.tensor_keys.action else x[k]) for k in self.value_network.in_keys}
         if params is self.value_network_params:
             return call(self.bound("value_network"), None, inputs).squeeze(-1)

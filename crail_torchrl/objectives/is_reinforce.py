@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -16,6 +17,9 @@ from crail_torchrl.objectives.calls import BoundNetworks, call, read
 from crail_torchrl.objectives.inputs import CheckedInputs
 from crail_torchrl.objectives.one_step import set_gamma
 from crail_torchrl.objectives.state_value import LossStateValue
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 __all__ = ["ISReinforceLoss", "WEIGHTINGS", "BASELINES"]
 
@@ -219,7 +223,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         bc_coef: float = 0.0,
         behaviour_policy: TensorDictModuleBase | None = None,
         bc_num_samples: int = 1,
-    ):
+    ) -> None:
         super().__init__()
         if weighting not in WEIGHTINGS:
             raise ValueError(f"Unknown weighting {weighting!r}; valid weightings: {list(WEIGHTINGS)}.")
@@ -249,10 +253,10 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
     # the returns of Eq. 3-4 are Monte Carlo (TD(1)) returns, importance-weighted, computed by the loss itself
     default_value_estimator = ValueEstimators.TD1
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
+    def _forward_value_estimator_keys(self, **kwargs: Any) -> None:
         pass
 
-    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams: Any) -> Self:
         """Sets the discount; the estimator itself is the loss's own (``ValueEstimators.TD1`` only).
 
         The loss computes importance-weighted Monte Carlo returns over each
@@ -332,7 +336,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         following = [("next", k) for k in value_in] if self.bootstrap else []
         return [*state, keys.action, keys.behaviour_log_prob, ("next", keys.reward), ("next", keys.done), *following]
 
-    def missing_key_hint(self, key) -> str | None:
+    def missing_key_hint(self, key: NestedKey) -> str | None:
         if self.bootstrap and isinstance(key, tuple) and key[0] == "next" and key[1:] != (self.tensor_keys.reward,) \
                 and key[1:] != (self.tensor_keys.done,):
             return ("bootstrap=True reads V_i at the last next state; pass bootstrap=False to fit V to the "
@@ -421,7 +425,16 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         value = self.state_value(next_td[rows, last]).reshape(B)
         return torch.where(terminated[rows, last], torch.zeros_like(value), value)
 
-    def _sequence_terms(self, log_pi, log_step_ratio, reward, valid, pred, tail, returns):
+    def _sequence_terms(
+        self,
+        log_pi: torch.Tensor,
+        log_step_ratio: torch.Tensor,
+        reward: torch.Tensor,
+        valid: torch.Tensor,
+        pred: torch.Tensor,
+        tail: torch.Tensor | None,
+        returns: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Paper Eq. 3 and Eq. 7 with one weight per sequence."""
         T = reward.shape[-1]
         maskf = valid.to(reward.dtype)
@@ -447,7 +460,9 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         return loss_actor, b.mean(), w, target
 
     @torch.no_grad()
-    def _weighted_value_terms(self, log_step_ratio, reward, valid, tail):
+    def _weighted_value_terms(
+        self, log_step_ratio: torch.Tensor, reward: torch.Tensor, valid: torch.Tensor, tail: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``value_loss="weighted"``: the weights ``min(1, rho(h))`` and the returns ``G_t`` (+ tail)."""
         T = reward.shape[-1]
         maskf = valid.to(reward.dtype)
@@ -458,7 +473,15 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
             returns = returns + self.gamma ** steps_left.clamp_min(0) * tail[:, None] * maskf
         return weight, returns
 
-    def _per_decision_terms(self, log_pi, log_step_ratio, reward, valid, pred, tail):
+    def _per_decision_terms(
+        self,
+        log_pi: torch.Tensor,
+        log_step_ratio: torch.Tensor,
+        reward: torch.Tensor,
+        valid: torch.Tensor,
+        pred: torch.Tensor,
+        tail: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per-decision importance sampling (Precup et al. 2000) of Eq. 3 and Eq. 7."""
         B, T = reward.shape
         maskf = valid.to(reward.dtype)

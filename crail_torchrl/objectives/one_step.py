@@ -1,7 +1,12 @@
 """The value-estimator API of losses that bootstrap one step from random transitions."""
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 from torchrl.objectives import ValueEstimators
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 __all__ = ["OneStepTarget", "set_gamma"]
 
@@ -16,10 +21,10 @@ class OneStepTarget:
 
     default_value_estimator = ValueEstimators.TD0
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
+    def _forward_value_estimator_keys(self, **kwargs: Any) -> None:
         pass
 
-    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams: Any) -> Self:
         """Only ``ValueEstimators.TD0`` applies; ``gamma=`` sets the discount.
 
         Raises:
@@ -39,7 +44,7 @@ class OneStepTarget:
         return self
 
 
-def set_gamma(loss, hyperparams: dict) -> None:
+def set_gamma(loss: Any, hyperparams: dict[str, Any]) -> None:
     """``make_value_estimator``'s keywords: ``gamma`` in [0, 1] sets ``loss.gamma``; any other is an error."""
     unknown = set(hyperparams) - {"gamma"}
     if unknown:

@@ -160,7 +160,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         bc_coef: float = 0.0,
         behaviour_policy: TensorDictModuleBase | None = None,
         bc_num_samples: int = 1,
-    ):
+    ) -> None:
         super().__init__()
         if int(num_qvalue_nets) < 1:
             raise ValueError(f"num_qvalue_nets must be >= 1, got {num_qvalue_nets!r}.")
@@ -205,7 +205,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
 
     # ------------------------------------------------------------ torchrl API
     @property
-    def in_keys(self):
+    def in_keys(self) -> list[NestedKey]:
         keys = self.tensor_keys
         actor_in = list(self.actor_network.in_keys)
         out = [keys.action, ("next", keys.reward), ("next", keys.done), ("next", keys.terminated),
@@ -215,7 +215,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         return list(dict.fromkeys(out))
 
     @property
-    def out_keys(self):
+    def out_keys(self) -> list[str]:
         keys = ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
         if self.version == 1:
             keys.append("loss_value")
@@ -233,10 +233,10 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         network = self.value_network if self.version == 1 else None  # v2 has no value_network attribute
         return [] if network is None else list(network.in_keys)
 
-    def _obs_keys(self, qnet) -> list:
+    def _obs_keys(self, qnet: TensorDictModule) -> list:
         return [k for k in qnet.in_keys if k != self.tensor_keys.action]
 
-    def _policy(self, params, states: TensorDictBase | dict):
+    def _policy(self, params: TensorDictBase, states: TensorDictBase | dict) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Pre-tanh ``(loc, scale)`` at ``states``, or ``None`` for an actor without ``dist_params``."""
         if not hasattr(self.actor_network, "dist_params"):
             return None
@@ -245,7 +245,9 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         with params.to_module(self.actor_network):
             return self.actor_network.dist_params(states)
 
-    def _sample(self, params, states: TensorDictBase | dict):
+    def _sample(
+        self, params: TensorDictBase, states: TensorDictBase | dict
+    ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
         """``u ~ pi(.|x)`` (reparameterised), ``log pi(u|x)`` and the ``(loc, scale)`` used."""
         dist_params = self._policy(params, states)
         if dist_params is not None:
@@ -256,7 +258,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
             action = dist.rsample()
             return action, dist.log_prob(action), None
 
-    def _q(self, params, obs: dict, action: torch.Tensor, batched_inputs: bool = False) -> torch.Tensor:
+    def _q(self, params: TensorDictBase, obs: dict, action: torch.Tensor, batched_inputs: bool = False) -> torch.Tensor:
         """``[n, *batch]`` Q values of the ``n`` Q networks."""
         inputs = {**obs, self.tensor_keys.action: action}
         return call_ensemble(self.qvalue_network, params, inputs, batched_inputs).squeeze(-1)

@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import itertools
+from typing import Any, Iterable
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 
 __all__ = ["LossStateValue", "shares_tensors"]
 
@@ -31,7 +33,7 @@ class LossStateValue(TensorDictModuleBase):
         out_key (str): where to write. Defaults to ``"state_value"``.
     """
 
-    def __init__(self, loss, in_keys, out_key: str = "state_value"):
+    def __init__(self, loss: Any, in_keys: Iterable[NestedKey], out_key: NestedKey = "state_value") -> None:
         super().__init__()
         self.__dict__["loss"] = loss
         self.in_keys = list(in_keys)
