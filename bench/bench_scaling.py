@@ -41,12 +41,24 @@ def crail_loop(m: int, args, compile: bool = False) -> float:
     env = make_env("halfcheetah", seed=0)
     crail = CRAIL.build(list(SUBSETS[m]), 17, env.full_action_spec["action"], beta=0.05, bc_coef=0.1, seq_len=args.seq_len,
                         compile=compile)
-    transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len)
+    # the recipe's sampler: T stored steps serve REINFORCE (the slice sampler would wait for K * T)
+    transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len,
+                                                 sequence_sampler="window")
+    skipped = []
 
     def update():
-        crail.update(transitions.sample(), sample_sequences(sequences) if crail.needs("sequences") else None)
+        batch = sample_sequences(sequences) if crail.needs("sequences") else None
+        if batch is None and crail.needs("sequences"):
+            skipped.append(len(sequences))
+        crail.update(transitions.sample(), batch)
 
-    return _loop(env, crail.mixture, transitions, update, args)
+    before = {}
+    sps = _loop(env, crail.mixture, transitions, update, args, on_start=lambda: before.update(
+        {n: m.num_updates for n, m in crail.modules.items()}))
+    idle = [n for n, m in crail.modules.items() if m.num_updates == before[n]]
+    if idle:
+        raise RuntimeError(f"modules {idle} were not updated in the timed frames; raise --warmup above T={args.seq_len}.")
+    return sps
 
 
 def update_throughput(m: int, args) -> dict[str, float]:
@@ -58,12 +70,15 @@ def update_throughput(m: int, args) -> dict[str, float]:
     learners = {"eager": False, **({"compiled": True} if args.compile else {})}
     crails = {k: CRAIL.build(list(SUBSETS[m]), 17, env.full_action_spec["action"], beta=0.05, bc_coef=0.1,
                              seq_len=args.seq_len, compile=c) for k, c in learners.items()}
-    transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len)
+    transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len,
+                                                 sequence_sampler="window")
     collector = Collector(env, crails["eager"].mixture, frames_per_batch=args.frames_per_batch, total_frames=args.warmup)
     for data in collector:
         transitions.extend(data.reshape(-1))
     collector.shutdown()
     batches = [(transitions.sample(), sample_sequences(sequences)) for _ in range(4)]
+    if crails["eager"].needs("sequences") and any(s is None for _, s in batches):
+        raise RuntimeError(f"no sequences to sample after {args.warmup} frames; raise --warmup above T={args.seq_len}.")
     flops = update_flops(lambda b: crails["eager"].update(*b), batches[0])
     times = {k: [] for k in crails}
     for _ in range(2):  # untimed: compilation
@@ -108,8 +123,9 @@ def torchrl_sac_loop(args, compile: bool = False) -> float:
     return _loop(env, actor, transitions, update, args)
 
 
-def _loop(env, policy, transitions, update, args) -> float:
-    """Steps per second over ``args.frames`` frames, after ``args.warmup`` frames."""
+def _loop(env, policy, transitions, update, args, on_start=None) -> float:
+    """Steps per second over ``args.frames`` frames, after ``args.warmup`` frames
+    (``on_start()`` is called when the timing starts)."""
     collector = Collector(env, policy, frames_per_batch=args.frames_per_batch, total_frames=args.warmup + args.frames)
     budget, seen, t0 = 0.0, 0, None
     for data in collector:
@@ -120,6 +136,8 @@ def _loop(env, policy, transitions, update, args) -> float:
             budget -= 1
             update()
         if t0 is None and seen >= args.warmup:
+            if on_start is not None:
+                on_start()
             t0, start = time.perf_counter(), seen
     collector.shutdown()
     return (seen - start) / (time.perf_counter() - t0)
@@ -139,7 +157,8 @@ def main():
     parser.add_argument("--keep-denormals", action="store_true", help="do not flush denormal floats to zero")
     parser.add_argument("--compile", action="store_true", help="also run our loop with compile=True")
     parser.add_argument("--compile-reference", action="store_true", help="also run the torchrl loop with a compiled loss")
-    parser.add_argument("--rounds", type=int, default=1, help="repeats; each run is paired with a reference run next to it")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="repeats; each run is paired with a reference run next to it (0: no loops, only --update-reps)")
     parser.add_argument("--update-reps", type=int, default=0,
                         help="also time this many updates of the largest M alone, against the matmul peak")
     args = parser.parse_args()
@@ -160,10 +179,13 @@ def main():
             ratios[m, compiled].append(ref / sps[m, compiled][-1])
         if args.compile_reference:
             refs_compiled.append(torchrl_sac_loop(args, compile=True))
+    if not args.rounds:  # --rounds 0: only the update alone (--update-reps)
+        configs, ratios = [], {}
     print(f"HalfCheetah-v5, {args.updates_per_frame} updates/frame, batch {args.batch}, T={args.seq_len}, "
           f"K={args.num_sequences}, {args.threads} thread(s), {args.frames} timed frames, "
           f"flush denormals={not args.keep_denormals}, {args.rounds} round(s)")
-    print(f"torchrl SACLoss single-module loop: median {median(refs):.1f} steps/s, range {min(refs):.1f} to {max(refs):.1f}")
+    if refs:
+        print(f"torchrl SACLoss single-module loop: median {median(refs):.1f} steps/s, range {min(refs):.1f} to {max(refs):.1f}")
     if refs_compiled:
         print(f"torchrl SACLoss single-module loop, compiled loss: median {median(refs_compiled):.1f} steps/s")
     print(f"{'M':>3}  {'modules':<62}{'compiled':>9}{'steps/s':>9}{'cost vs torchrl SAC (median, range)':>38}")
