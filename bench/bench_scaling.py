@@ -10,6 +10,7 @@ the same run, for the ratio.
     python bench/bench_scaling.py --frames 300 --updates-per-frame 1
     python bench/bench_scaling.py --frames 300 --compile   # also torch.compile ours and the reference
     python bench/bench_scaling.py --modules 6 --seq-len 300 --compile --update-reps 20   # and one update alone
+    python bench/bench_scaling.py --modules 6 --seq-len 300 --bc-states 256   # the BC term at 256 states of each batch
 
 Targets: the six-module loop (T = 300, 1 update per step) costs at most 2.3x the single-module torchrl
 SAC loop per env step eagerly, and at most 2.0x compiled; the six-module update, compiled, reaches
@@ -40,7 +41,7 @@ SUBSETS = {1: PAPER_MODULES[:1], 2: PAPER_MODULES[:2], 4: PAPER_MODULES[:4], 6: 
 def crail_loop(m: int, args, compile: bool = False) -> float:
     env = make_env("halfcheetah", seed=0)
     crail = CRAIL.build(list(SUBSETS[m]), 17, env.full_action_spec["action"], beta=0.05, bc_coef=0.1, seq_len=args.seq_len,
-                        compile=compile)
+                        compile=compile, bc_states=args.bc_states)
     # the recipe's sampler: T stored steps serve REINFORCE (the slice sampler would wait for K * T)
     transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len,
                                                  sequence_sampler="window")
@@ -69,7 +70,7 @@ def update_throughput(m: int, args) -> dict[str, float]:
     env = make_env("halfcheetah", seed=0)
     learners = {"eager": False, **({"compiled": True} if args.compile else {})}
     crails = {k: CRAIL.build(list(SUBSETS[m]), 17, env.full_action_spec["action"], beta=0.05, bc_coef=0.1,
-                             seq_len=args.seq_len, compile=c) for k, c in learners.items()}
+                             seq_len=args.seq_len, compile=c, bc_states=args.bc_states) for k, c in learners.items()}
     transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len,
                                                  sequence_sampler="window")
     collector = Collector(env, crails["eager"].mixture, frames_per_batch=args.frames_per_batch, total_frames=args.warmup)
@@ -159,6 +160,8 @@ def main():
     parser.add_argument("--compile-reference", action="store_true", help="also run the torchrl loop with a compiled loss")
     parser.add_argument("--rounds", type=int, default=1,
                         help="repeats; each run is paired with a reference run next to it (0: no loops, only --update-reps)")
+    parser.add_argument("--bc-states", type=int, default=None,
+                        help="CRAIL.build(bc_states=...): the BC term at that many states of each batch (default: all)")
     parser.add_argument("--update-reps", type=int, default=0,
                         help="also time this many updates of the largest M alone, against the matmul peak")
     args = parser.parse_args()
@@ -183,7 +186,7 @@ def main():
         configs, ratios = [], {}
     print(f"HalfCheetah-v5, {args.updates_per_frame} updates/frame, batch {args.batch}, T={args.seq_len}, "
           f"K={args.num_sequences}, {args.threads} thread(s), {args.frames} timed frames, "
-          f"flush denormals={not args.keep_denormals}, {args.rounds} round(s)")
+          f"flush denormals={not args.keep_denormals}, {args.rounds} round(s), bc_states={args.bc_states}")
     if refs:
         print(f"torchrl SACLoss single-module loop: median {median(refs):.1f} steps/s, range {min(refs):.1f} to {max(refs):.1f}")
     if refs_compiled:

@@ -111,6 +111,9 @@ def validate(cfg: DictConfig) -> None:
     fps = cfg.eval.video_fps
     if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0):
         raise ValueError(f"eval.video_fps must be null (real time) or a number > 0, got {fps!r}.")
+    bc_states = cfg.agent.bc_states
+    if bc_states is not None and (isinstance(bc_states, bool) or not isinstance(bc_states, int) or bc_states < 1):
+        raise ValueError(f"agent.bc_states must be null (every state) or a positive integer, got {bc_states!r}.")
     if not isinstance(cfg.agent.rbf_fit_frames, int) or cfg.agent.rbf_fit_frames < 0:
         raise ValueError(f"agent.rbf_fit_frames must be an integer >= 0, got {cfg.agent.rbf_fit_frames!r}.")
     if not isinstance(cfg.collector.init_random_frames, int) or cfg.collector.init_random_frames < 0:
@@ -334,7 +337,7 @@ def build(cfg: DictConfig):
         reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation, "value_loss": exp.value_loss},
         max_grad_norm=({key.replace("_", "-"): value for key, value in agent.max_grad_norm.items()}
                        if isinstance(agent.max_grad_norm, DictConfig) else agent.max_grad_norm),
-        compile=cfg.compile, device=cfg.device,
+        compile=cfg.compile, device=cfg.device, bc_states=agent.bc_states,
     )
     primer = crail.mixture.make_tensordict_primer()
     if primer is not None:

@@ -4,6 +4,7 @@ import copy
 import pytest
 import torch
 from torchrl.collectors import Collector
+from torchrl.data import Bounded
 
 from crail_torchrl.envs import make_env
 from crail_torchrl.learner import CRAIL, NonFiniteLossError, make_replay_buffers, parse_module, sample_sequences
@@ -185,16 +186,37 @@ def test_compiled_update_matches_eager():
         assert compiled.modules[name].num_updates == 2
 
 
-def test_bc_targets_for_both_batches_in_one_mixture_call():
-    crail, transitions, sequences = _setup(["sac-rbf", "reinforce-rbf"], bc_coef=1.0)
-    t, s = transitions.sample(), sequences.sample()
+def _mixture_calls(crail, batches):
+    """The BC targets of ``[transitions, sequences]``, and the batch shape of every mixture call made for them."""
     calls = []
     sampler = crail.modules["sac_rbf"].loss.behaviour_policy
     hook = sampler.register_forward_hook(lambda mod, args, out: calls.append(out.shape))
     try:
-        t2, s2 = crail.add_bc_targets([t, s], ["transitions", "sequences"])
+        return calls, crail.add_bc_targets(batches, ["transitions", "sequences"])
     finally:
         hook.remove()
+
+
+def test_bc_states_draws_the_bc_sample_at_that_many_states_of_each_batch():
+    crail, transitions, sequences = _setup(["sac-rbf", "reinforce-rbf"], bc_coef=1.0, bc_states=8)
+    t, s = transitions.sample(), sequences.sample()
+    calls, (t2, s2) = _mixture_calls(crail, [t, s])
+    assert calls == [torch.Size([16])]  # 8 states of each batch, in one mixture call
+    for before, after in ((t, t2), (s, s2)):
+        mask = after["bc_mask"]
+        assert mask.shape == before.shape and mask.sum().item() == 8
+        assert (after["bc_action"][~mask] == 0).all() and (after["bc_action"][mask].abs() > 0).any()
+        assert "bc_mask" not in before.keys()
+    out = crail.update(t, s)
+    assert all(torch.isfinite(v).all() for terms in out.values() for v in terms.values())
+    with pytest.raises(ValueError, match="bc_states must be None .* got 0"):
+        CRAIL.build(["sac-rbf"], 17, Bounded(-1.0, 1.0, (6,)), bc_states=0)
+
+
+def test_bc_targets_for_both_batches_in_one_mixture_call():
+    crail, transitions, sequences = _setup(["sac-rbf", "reinforce-rbf"], bc_coef=1.0)
+    t, s = transitions.sample(), sequences.sample()
+    calls, (t2, s2) = _mixture_calls(crail, [t, s])
     assert calls == [torch.Size([t.numel() + s.numel()])]
     for before, after in ((t, t2), (s, s2)):
         assert "bc_action" not in before.keys()  # the inputs are not modified

@@ -196,6 +196,32 @@ def test_bc_targets_from_the_batch_and_set_keys():
     torch.testing.assert_close(loss(data.clone())["bc_cross_entropy"], a)
 
 
+def test_bc_mask_averages_the_kl_over_the_marked_states_only():
+    """Eq. 16 on a subset: with ``bc_mask``, loss_bc = eta * mean over the marked states of
+    log pi_bar(u|x) - log pi(u|x), log pi of the tanh-Gaussian written out by hand."""
+    actor = make_actor("NN", "stochastic", OBS, SPEC)
+    loss = SACBCLoss(actor, make_critic("NN", "Q", OBS, ACT), make_critic("NN", "V", OBS), num_qvalue_nets=1, bc_coef=0.5)
+    data = transitions()
+    g = torch.Generator().manual_seed(3)
+    data["bc_action"] = torch.rand(N, ACT, generator=g) * 1.8 - 0.9
+    data["bc_action_log_prob"] = torch.randn(N, generator=g)
+    mask = torch.zeros(N, dtype=torch.bool)
+    mask[[1, 4, 5, 20]] = True
+    data["bc_mask"] = mask
+    out = loss(data.clone())
+    with torch.no_grad():
+        loc, scale = actor.dist_params(data)
+        u = data["bc_action"]
+        z = torch.atanh(u)
+        log_pi = (torch.distributions.Normal(loc, scale).log_prob(z) - torch.log1p(-u.pow(2))).sum(-1)
+        kl = (data["bc_action_log_prob"] - log_pi)[mask].mean()
+    torch.testing.assert_close(out["bc_kl"], kl, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(out["loss_bc"], 0.5 * kl, rtol=1e-4, atol=1e-5)
+    # the states left out do not matter: other targets there give the same term
+    data["bc_action"][~mask] = 0.0
+    torch.testing.assert_close(loss(data.clone())["loss_bc"], out["loss_bc"])
+
+
 def test_bc_gradient_reaches_only_the_actor():
     behaviour = make_actor("NN", "stochastic", OBS, SPEC)
     actor = make_actor("NN", "stochastic", OBS, SPEC)

@@ -140,6 +140,7 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_p
         ("collector.total_frames=-5", "collector.total_frames must be a positive integer, got -5"),
         ("logger.backend=mlflow", "Unknown logger 'mlflow'"),
         ("compile=maybe", "compile must be true or false, got 'maybe'"),
+        ("agent.bc_states=0", r"agent.bc_states must be null \(every state\) or a positive integer, got 0"),
         ("agent.sequence_sampler=episodes", "Unknown agent.sequence_sampler 'episodes'; valid samplers"),
         ("device=gpu", "Unknown device 'gpu'; valid devices: 'cpu', 'cuda'"),
         ("device=mps", "Unsupported device 'mps'; valid devices"),

@@ -118,14 +118,22 @@ class CRAIL:
         modules (sequence of LearningModule): the modules, in mixture order.
         mixture (MixtureActor): their behaviour policy.
         seq_len (int): T, the sequence length of the REINFORCE data.
+        compile (bool): ``torch.compile`` the mixture's BC sampling. Defaults to ``False``.
+        bc_states (int, optional): at most this many states of each batch carry BC
+            targets, drawn uniformly without replacement (the others are masked out
+            of the BC term). ``None``: every state, as in the paper. Defaults to ``None``.
     """
 
     def __init__(
-        self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int, compile: bool = False
+        self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int, compile: bool = False,
+        bc_states: int | None = None,
     ) -> None:
+        if bc_states is not None and (isinstance(bc_states, bool) or not isinstance(bc_states, int) or bc_states < 1):
+            raise ValueError(f"bc_states must be None (every state) or an integer >= 1, got {bc_states!r}.")
         self.modules = {m.name: m for m in modules}
         self.mixture = mixture
         self.seq_len = int(seq_len)
+        self.bc_states = bc_states
         self._sample_bc = compile_per_instance(self._sample_behaviour) if compile else self._sample_behaviour
 
     @classmethod
@@ -152,6 +160,7 @@ class CRAIL:
         max_grad_norm: float | Mapping[str, float | None] | None = None,
         compile: bool = False,
         device: torch.device | str | None = None,
+        bc_states: int | None = None,
     ) -> "CRAIL":
         """Builds the modules from a short description.
 
@@ -195,6 +204,10 @@ class CRAIL:
             device (torch.device or str, optional): where every network, its
                 optimiser state and its targets live (``"cuda"``); the
                 mixture then acts on that device too. Defaults to the CPU.
+            bc_states (int, optional): estimate the BC term (Eq. 5, 16) at most at
+                this many states of each batch, drawn uniformly (``None``: at every
+                state, the paper's). ``256`` cuts the mixture's BC sample of a
+                K x T = 1,200-step sequence batch to 256 states (docs/losses.md).
 
         Examples:
             >>> from torchrl.data import Bounded
@@ -296,7 +309,7 @@ class CRAIL:
             # pi_selected, not the per-step mixture; CLIS's truncated ratio is pi_i / pi_selected (docs/losses.md)
             if m.data == "sequences" and (mode == "episodic" or m.loss.weighting.endswith("truncated")):
                 m.loss.set_keys(behaviour_log_prob="selected_log_prob")
-        return cls(learning, mixture, seq_len, compile)
+        return cls(learning, mixture, seq_len, compile, bc_states)
 
     # ------------------------------------------------------------------ training
     @property
@@ -408,22 +421,44 @@ class CRAIL:
         sampler = todo[0][2]
         if any(t[2] is not sampler for t in todo):  # behaviour policies set by hand: one call each
             for i, keys, policy in todo:
-                out[i] = self._set_bc_targets(out[i], keys, *self._sample_bc(policy, self._states(policy, out[i])))
+                states = self._states(policy, out[i])
+                pick = self._pick(states)
+                action, log_prob = self._sample_bc(policy, states if pick is None else states[pick])
+                out[i] = self._set_bc_targets(out[i], keys, action, log_prob, pick)
             return out
         states = [self._states(sampler, out[i]) for i, _, _ in todo]
-        action, log_prob = self._sample_bc(sampler, torch.cat(states) if len(states) > 1 else states[0])
-        sizes = [s.numel() for s in states]
-        for (i, keys, _), a, lp in zip(todo, action.split(sizes), log_prob.split(sizes)):
-            out[i] = self._set_bc_targets(out[i], keys, a, lp)
+        picks = [self._pick(s) for s in states]
+        chosen = [s if p is None else s[p] for s, p in zip(states, picks)]
+        action, log_prob = self._sample_bc(sampler, torch.cat(chosen) if len(chosen) > 1 else chosen[0])
+        sizes = [s.numel() for s in chosen]
+        for (i, keys, _), a, lp, p in zip(todo, action.split(sizes), log_prob.split(sizes), picks):
+            out[i] = self._set_bc_targets(out[i], keys, a, lp, p)
         return out
+
+    def _pick(self, states: TensorDictBase) -> torch.Tensor | None:
+        """``bc_states`` indices drawn without replacement, or ``None`` for every state."""
+        n = states.numel()
+        if self.bc_states is None or n <= self.bc_states:
+            return None
+        return torch.randperm(n, device=states.device)[: self.bc_states]
 
     @staticmethod
     def _states(sampler: TensorDictModuleBase, batch: TensorDictBase) -> TensorDictBase:
         return batch.select(*sampler.in_keys, strict=False).reshape(-1)  # new containers: the batch is not written to
 
     @staticmethod
-    def _set_bc_targets(batch: TensorDictBase, keys: Any, action: torch.Tensor, log_prob: torch.Tensor) -> TensorDictBase:
+    def _set_bc_targets(
+        batch: TensorDictBase, keys: Any, action: torch.Tensor, log_prob: torch.Tensor, pick: torch.Tensor | None = None
+    ) -> TensorDictBase:
         batch = batch.clone(False)
+        if pick is not None:  # targets at the picked states only; bc_mask says which
+            n = batch.numel()
+            full_action, full_log_prob = action.new_zeros(n, *action.shape[1:]), log_prob.new_zeros(n)
+            full_action[pick], full_log_prob[pick] = action, log_prob
+            mask = torch.zeros(n, dtype=torch.bool, device=action.device)
+            mask[pick] = True
+            batch.set(keys.bc_mask, mask.reshape(batch.shape))
+            action, log_prob = full_action, full_log_prob
         batch.set(keys.bc_action, action.reshape(*batch.shape, *action.shape[1:]))
         batch.set(keys.bc_log_prob, log_prob.reshape(batch.shape))
         return batch

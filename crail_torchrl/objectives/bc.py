@@ -14,7 +14,10 @@ The targets come from one of two places:
 - precomputed targets under ``tensor_keys.bc_action`` (and optionally
   ``tensor_keys.bc_log_prob``) in the batch, for a behaviour policy of your
   own, a demonstrator say, or to share one sample among several losses
-  (the CRAIL learner does). When present they are used;
+  (the CRAIL learner does). When present they are used. A boolean
+  ``tensor_keys.bc_mask`` of the batch's shape, when present, says which
+  states carry targets: the KL is then averaged over those states only
+  (the learner's ``bc_states`` option);
 - otherwise a behaviour-policy module given to the loss (``behaviour_policy=``): any
   TensorDict module that, under ``ExplorationType.RANDOM``, writes an
   ``"action"`` and, ideally, its ``"action_log_prob"``, such as
@@ -22,7 +25,7 @@ The targets come from one of two places:
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import torch
 from tensordict import TensorDictBase
@@ -162,6 +165,20 @@ class BehaviourCloningMixin(_LossBase):
             f"in the batch."
         )
 
+    def _bc_mean(self, states: TensorDictBase) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The mean over the states that carry BC targets: all of them, or those of
+        ``tensor_keys.bc_mask`` (``[*batch]``, True where the targets hold) when the batch has one."""
+        key = getattr(self.tensor_keys, "bc_mask", None)
+        mask = None if key is None else states.get(key, None)
+        if mask is None:
+            return torch.mean
+        weight = mask.to(torch.get_default_dtype())
+
+        def masked_mean(x: torch.Tensor) -> torch.Tensor:  # x: [K, *batch], K samples per state
+            return (x * weight).sum() / (weight.sum().clamp_min(1.0) * (x.numel() // weight.numel()))
+
+        return masked_mean
+
     def bc_term(
         self,
         states: TensorDictBase,
@@ -192,10 +209,11 @@ class BehaviourCloningMixin(_LossBase):
         else:
             with actor_params.to_module(actor, preserve_module_state=False):
                 log_prob = actor_log_density(actor, states, action.detach())
-        cross_entropy = -log_prob.mean()
+        mean = self._bc_mean(states)
+        cross_entropy = -mean(log_prob)
         out = {"bc_cross_entropy": cross_entropy.detach()}
         if behaviour_log_prob is not None:
-            kl = behaviour_log_prob.detach().mean() + cross_entropy
+            kl = mean(behaviour_log_prob.detach()) + cross_entropy
             out["bc_kl"] = kl.detach()
         else:
             kl = cross_entropy

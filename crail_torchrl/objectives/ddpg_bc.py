@@ -90,6 +90,7 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMi
             priority (NestedKey): kept for torchrl compatibility (this loss never writes it). Defaults to ``"td_error"``.
             bc_action (NestedKey): precomputed BC target actions. Defaults to ``"bc_action"``.
             bc_log_prob (NestedKey): their behaviour log-probs. Defaults to ``"bc_action_log_prob"``.
+            bc_mask (NestedKey): which states carry BC targets (optional). Defaults to ``"bc_mask"``.
         """
 
         action: NestedKey = "action"
@@ -101,6 +102,7 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMi
         priority: NestedKey = "td_error"
         bc_action: NestedKey = "bc_action"
         bc_log_prob: NestedKey = "bc_action_log_prob"
+        bc_mask: NestedKey = "bc_mask"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys

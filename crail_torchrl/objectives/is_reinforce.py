@@ -181,6 +181,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
                 Defaults to ``"terminated"``.
             bc_action (NestedKey): precomputed BC targets. Defaults to ``"bc_action"``.
             bc_log_prob (NestedKey): their log-probs. Defaults to ``"bc_action_log_prob"``.
+            bc_mask (NestedKey): which states carry BC targets (optional). Defaults to ``"bc_mask"``.
         """
 
         action: NestedKey = "action"
@@ -191,6 +192,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         terminated: NestedKey = "terminated"
         bc_action: NestedKey = "bc_action"
         bc_log_prob: NestedKey = "bc_action_log_prob"
+        bc_mask: NestedKey = "bc_mask"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys

@@ -115,6 +115,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
             priority (NestedKey): kept for torchrl compatibility (this loss never writes it). Defaults to ``"td_error"``.
             bc_action (NestedKey): precomputed BC target actions. Defaults to ``"bc_action"``.
             bc_log_prob (NestedKey): their behaviour log-probs. Defaults to ``"bc_action_log_prob"``.
+            bc_mask (NestedKey): which states carry BC targets (optional). Defaults to ``"bc_mask"``.
         """
 
         action: NestedKey = "action"
@@ -127,6 +128,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         priority: NestedKey = "td_error"
         bc_action: NestedKey = "bc_action"
         bc_log_prob: NestedKey = "bc_action_log_prob"
+        bc_mask: NestedKey = "bc_mask"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys

@@ -18,6 +18,8 @@ env:
 agent:
   beta: 0.05                 # inverse temperature of the mixing weights (Eq. 2)
   bc_coef: 0.1               # eta, weight of the behaviour-cloning KL (Eq. 6, 17); 0 = CLIS
+  bc_states: null            # estimate the BC KL at most at this many states of each batch (null: every
+                             # state, the paper's; 256 cuts the mixture's sample of a 1,200-step sequence batch)
   gamma: 0.99                # discount
   tau: 0.005                 # target-network smoothing (Alg. 4-5, line 7/5)
   seq_len: 300               # T, the REINFORCE sequence length (section 4.1)
