@@ -45,13 +45,8 @@ def crail_loop(m: int, args, compile: bool = False) -> float:
     # the recipe's sampler: T stored steps serve REINFORCE (the slice sampler would wait for K * T)
     transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len,
                                                  sequence_sampler="window")
-    skipped = []
-
     def update():
-        batch = sample_sequences(sequences) if crail.needs("sequences") else None
-        if batch is None and crail.needs("sequences"):
-            skipped.append(len(sequences))
-        crail.update(transitions.sample(), batch)
+        crail.update(transitions.sample(), sample_sequences(sequences) if crail.needs("sequences") else None)
 
     before = {}
     sps = _loop(env, crail.mixture, transitions, update, args, on_start=lambda: before.update(

@@ -438,7 +438,6 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         returns: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Paper Eq. 3 and Eq. 7 with one weight per sequence."""
-        T = reward.shape[-1]
         maskf = valid.to(reward.dtype)
         w = self._weights(log_step_ratio.sum(-1))
         with torch.no_grad():
@@ -453,10 +452,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
 
         # Eq. 7: Y_t = w(rho_{t:T-1}) G_t (+ gamma^{T-t} V(x_T))
         log_rho_to_go = log_step_ratio.flip(-1).cumsum(-1).flip(-1)
-        reward_to_go = (reward * maskf) @ self._discount_matrix(T, reward).T
-        if tail is not None:
-            steps_left = valid.sum(-1, keepdim=True) - torch.arange(T, device=reward.device)
-            reward_to_go = reward_to_go + self.gamma ** steps_left.clamp_min(0) * tail[:, None] * maskf
+        reward_to_go = self._returns_to_go(reward, valid, tail)
         w_t = self._weights(log_rho_to_go, valid)
         target = (w_t * reward_to_go).detach()
         return loss_actor, b.mean(), w, target
@@ -466,14 +462,18 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         self, log_step_ratio: torch.Tensor, reward: torch.Tensor, valid: torch.Tensor, tail: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``value_loss="weighted"``: the weights ``min(1, rho(h))`` and the returns ``G_t`` (+ tail)."""
-        T = reward.shape[-1]
-        maskf = valid.to(reward.dtype)
         weight = log_step_ratio.sum(-1, keepdim=True).clamp(max=0.0).exp().expand_as(reward)
-        returns = (reward * maskf) @ self._discount_matrix(T, reward).T
-        if tail is not None:
-            steps_left = valid.sum(-1, keepdim=True) - torch.arange(T, device=reward.device)
-            returns = returns + self.gamma ** steps_left.clamp_min(0) * tail[:, None] * maskf
-        return weight, returns
+        return weight, self._returns_to_go(reward, valid, tail)
+
+    def _discounted_tail(self, valid: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
+        """``gamma^{T_h - t} V(x_{T_h})`` at every valid step ``t`` of a window ending at ``T_h``, ``[B, T]``."""
+        steps_left = valid.sum(-1, keepdim=True) - torch.arange(valid.shape[-1], device=valid.device)
+        return self.gamma ** steps_left.clamp_min(0) * tail[:, None] * valid.to(tail.dtype)
+
+    def _returns_to_go(self, reward: torch.Tensor, valid: torch.Tensor, tail: torch.Tensor | None) -> torch.Tensor:
+        """``G_t = sum_{t'>=t} gamma^{t'-t} r_t'`` over the valid steps, plus the discounted tail value."""
+        returns = (reward * valid.to(reward.dtype)) @ self._discount_matrix(reward.shape[-1], reward).T
+        return returns if tail is None else returns + self._discounted_tail(valid, tail)
 
     def _per_decision_terms(
         self,
@@ -519,8 +519,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         if tail is not None:
             last = (valid.sum(-1) - 1)[:, None, None].expand(B, T, 1)
             w_last = w_span.gather(-1, last).squeeze(-1)  # w(rho_{t:T-1}), the weight of the last reward
-            steps_left = valid.sum(-1, keepdim=True) - idx
-            target = target + self.gamma ** steps_left.clamp_min(0) * w_last * tail[:, None] * maskf
+            target = target + w_last * self._discounted_tail(valid, tail)
         return loss_actor, b, w, target.detach()
 
     # ------------------------------------------------------------------ V for the mixture
