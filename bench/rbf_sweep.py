@@ -7,6 +7,7 @@ Two measurements, one process and one thread each (15 s to 5 minutes):
     python bench/rbf_sweep.py sweep --algo dpg --lrs 1e-3 3e-3 1e-2 3e-2 --seeds 0
     python bench/rbf_sweep.py sweep --algo reinforce --lrs 1e-4 1e-3 3e-3 1e-2 --seeds 0
     python bench/rbf_sweep.py sweep --algo sac --lrs 1e-2 --frames 20000 --frames-per-batch 1000 --eval-episodes 3
+    python bench/rbf_sweep.py sweep --algo sac --lrs 1e-2 --actor-lr 1e-3 --frames 20000 --frames-per-batch 1000 --eval-episodes 3
 
 ``bases`` collects warm-up frames with a fresh RBF x SAC module (its initial
 policy, as a training run does), fits the input standardisation on them and
@@ -24,7 +25,11 @@ mean ``|tanh(loc)|`` of the greedy action on stored states at the middle and
 the end, the mean return of ``--eval-episodes`` deterministic 1000-step
 episodes (eval env seed ``seed + 1000``) at the end next to the zero-action
 return of the same episodes, and the mean return of the last 3 training
-episodes. Results: docs/approximators.md.
+episodes, and, at the end, how the greedy action varies across stored states
+(its spread, the mean pre-tanh ``|loc|`` and the fraction saturated).
+``--actor-lr`` gives the actor its own step size, ``--num-bases`` sets the
+bases of every RBF network (``--algo sac2``: the modern SAC on RBF
+networks). Results: docs/approximators.md.
 """
 from __future__ import annotations
 
@@ -41,6 +46,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from crail_torchrl.envs import make_env
 from crail_torchrl.learner import CRAIL, make_replay_buffers, sample_sequences
 from crail_torchrl.networks import DEFAULT_INPUT_QUANTILE, NormalizedRBF, fit_rbf_inputs
+from crail_torchrl.networks.presets import PRESETS, ROLES, ApproximatorSpec
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", message=".*TensorDict.from_any.*")
@@ -206,6 +212,26 @@ def greedy_abs_action(actor, states: TensorDict) -> float:
         return actor(states.select("observation").clone())["action"].abs().mean().item()
 
 
+def greedy_statistics(actor, states: TensorDict) -> dict:
+    """The greedy action tanh(loc) at ``states``: mean |tanh(loc)|, its std across states (a state-blind policy
+    has 0), mean |loc| and the fraction of saturated pre-tanh means (|loc| > 2, where tanh' < 0.08)."""
+    with torch.no_grad():
+        loc, _ = actor.dist_params(states.select("observation").clone())
+    u = loc.tanh()
+    return {"abs": u.abs().mean().item(), "spread": u.std(0).mean().item(), "loc": loc.abs().mean().item(),
+            "saturated": (loc.abs() > 2).float().mean().item()}
+
+
+def split_actor_step_size(module, actor_lr: float) -> None:
+    """Gives the actor of ``module`` its own Adam step size; its critics keep theirs."""
+    actor = {id(t) for t in module.loss.actor_network_params.values(True, True)}
+    params = list(module.loss.parameters())
+    critic_lr = module.optimizer.param_groups[0]["lr"]
+    module.optimizer = torch.optim.Adam(
+        [{"params": [q for q in params if id(q) in actor], "lr": actor_lr},
+         {"params": [q for q in params if id(q) not in actor], "lr": critic_lr}], fused=True)
+
+
 def train_one(args, lr: float, seed: int) -> dict:
     torch.manual_seed(seed)
     env = make_env(TASK, "gymnasium", seed=seed)
@@ -213,6 +239,8 @@ def train_one(args, lr: float, seed: int) -> dict:
     description = f"{args.algo}-rbf"
     crail = CRAIL.build([description], obs_dim, spec, lr={args.algo: lr}, bc_coef=0.0)
     module = crail.modules[f"{args.algo}_rbf"]
+    if args.actor_lr is not None:
+        split_actor_step_size(module, args.actor_lr)
     transitions, sequences = make_replay_buffers(args.frames, args.batch_size, 4, 300)
     sequential = module.data == "sequences"  # REINFORCE: K = 4 sequences of T = 300 steps
     collector = Collector(env, crail.mixture, frames_per_batch=args.frames_per_batch, total_frames=args.frames,
@@ -245,10 +273,11 @@ def train_one(args, lr: float, seed: int) -> dict:
         for at in check_at:
             if at not in checks and frames >= at:
                 checks[at] = greedy_abs_action(module.actor, transitions.sample())
+    final = greedy_statistics(module.actor, transitions.sample()) if hasattr(module.actor, "dist_params") else {}
     collector.shutdown()
     ret = episode_return(module.actor, seed + 1000, episodes=args.eval_episodes)
     last = train_returns[-3:]
-    return {"checks": checks, "return": ret, "train": sum(last) / len(last) if last else float("nan"),
+    return {"checks": checks, "final": final, "return": ret, "train": sum(last) / len(last) if last else float("nan"),
             "updates": module.num_updates, "fitted": fitted,
             "ms_per_update": 1e3 * t_update / max(module.num_updates, 1), "seconds": time.perf_counter() - t0}
 
@@ -260,16 +289,21 @@ def run_sweep(args) -> None:
           f"batch {args.batch_size}; greedy |tanh(loc)| on {args.batch_size} stored states; "
           f"mean return of {args.eval_episodes} deterministic episode(s) (eval seed = seed + 1000); train: "
           f"mean return of the last 3 training episodes (exploring)")
+    print(f"{args.num_bases} bases per network; actor step size "
+          f"{'as the critics' if args.actor_lr is None else args.actor_lr}; at the end, on {args.batch_size} stored "
+          "states: spread = std of tanh(loc) across states, |loc| = mean pre-tanh |loc|, sat = fraction |loc| > 2")
     half = args.frames // 2
     print(f"{'lr':>8}{'seed':>6}{f'|a| @{half}':>12}{f'|a| @{args.frames}':>12}{'return':>10}{'zero-action':>13}"
-          f"{'train (last 3)':>16}"
+          f"{'train (last 3)':>16}{'spread':>8}{'|loc|':>7}{'sat':>6}"
           f"{'updates':>9}{'ms/upd':>8}{'s':>6}")
     for seed in args.seeds:
         for lr in args.lrs:
             out = train_one(args, lr, seed)
-            c = out["checks"]
+            c, f, nan = out["checks"], out["final"], float("nan")
             print(f"{lr:>8.0e}{seed:>6}{c.get(half, float('nan')):>12.3f}{c.get(args.frames, float('nan')):>12.3f}"
-                  f"{out['return']:>10.1f}{zero[seed]:>13.1f}{out['train']:>16.1f}{out['updates']:>9}{out['ms_per_update']:>8.1f}"
+                  f"{out['return']:>10.1f}{zero[seed]:>13.1f}{out['train']:>16.1f}"
+                  f"{f.get('spread', nan):>8.2f}{f.get('loc', nan):>7.2f}{f.get('saturated', nan):>6.2f}"
+                  f"{out['updates']:>9}{out['ms_per_update']:>8.1f}"
                   f"{out['seconds']:>6.0f}", flush=True)
     if args.fit:
         print(f"fitted: {out['fitted']}")
@@ -284,7 +318,7 @@ def main() -> None:
     b.add_argument("--draws", type=int, default=3, help="random centre draws averaged")
     b.add_argument("--seed", type=int, default=0)
     s = sub.add_parser("sweep", help="Adam step sizes of one RBF module")
-    s.add_argument("--algo", choices=["sac", "dpg", "reinforce"], default="sac")
+    s.add_argument("--algo", choices=["sac", "sac2", "dpg", "reinforce"], default="sac")
     s.add_argument("--lrs", type=float, nargs="+", default=[3e-4, 3e-3, 1e-2, 3e-2], help="Adam step sizes")
     s.add_argument("--seeds", type=int, nargs="+", default=[0])
     s.add_argument("--frames", type=int, default=5000, help="total env frames")
@@ -295,10 +329,14 @@ def main() -> None:
     s.add_argument("--quantile", type=float, default=DEFAULT_INPUT_QUANTILE, help="lower quantile of --method quantile")
     s.add_argument("--no-fit", dest="fit", action="store_false", help="keep raw inputs")
     s.add_argument("--eval-episodes", type=int, default=1, help="deterministic episodes at the end")
+    s.add_argument("--num-bases", type=int, default=64, help="bases of every RBF network (Table 2: 64)")
+    s.add_argument("--actor-lr", type=float, default=None, help="the actor's own Adam step size (default: --lrs)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
+    if args.command == "sweep" and args.num_bases != 64:  # every RBF network of the modules built below
+        PRESETS["RBF"] = {role: ApproximatorSpec("rbf", (args.num_bases,)) for role in ROLES}
     run_bases(args) if args.command == "bases" else run_sweep(args)
 
 
