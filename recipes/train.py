@@ -130,12 +130,23 @@ def validate(cfg: DictConfig) -> None:
         if not isinstance(cfg.collector.get("parallel", True), bool):
             raise ValueError(f"collector.parallel must be true or false, got {cfg.collector.parallel!r}.")
         sequence_modules = [d for d in cfg.experiment.modules if parse_module(d)[0] == "reinforce"] + list(cfg.experiment.fixed)
-        if sequence_modules:
+        if sequence_modules and cfg.agent.sequence_sampler != "window":
             raise ValueError(
                 f"collector.num_envs={num_envs} interleaves the envs' steps in the one buffer, but modules "
-                f"{sequence_modules} of experiment={cfg.experiment.name} train on sequences of T consecutive steps "
-                "of one trajectory; use collector.num_envs=1, or an experiment of SAC and DPG modules only."
+                f"{sequence_modules} of experiment={cfg.experiment.name} train on sequences of T consecutive steps, "
+                f"which agent.sequence_sampler={cfg.agent.sequence_sampler!r} reads as one trajectory; use "
+                "agent.sequence_sampler=window (it follows one env per sequence) or collector.num_envs=1."
             )
+        if sequence_modules:  # the window sampler finds each env's steps by the layout of whole batches
+            fpb = cfg.collector.frames_per_batch
+            for key in ("buffer.capacity", "collector.total_frames", "collector.init_random_frames"):
+                value = OmegaConf.select(cfg, key)
+                if value % fpb:
+                    raise ValueError(
+                        f"with collector.num_envs={num_envs} and modules {sequence_modules} that train on sequences, "
+                        f"{key}={value} must be a multiple of collector.frames_per_batch={fpb}: every write to the "
+                        "buffer must be a whole collector batch, so that each env's steps keep their place."
+                    )
         if mass_change_frame(cfg) is not None:
             raise ValueError(f"mass_change needs collector.num_envs=1 (it scales the mass of one env), got {num_envs}.")
 
@@ -344,9 +355,11 @@ def build(cfg: DictConfig):
         env.append_transform(primer)
         eval_env.append_transform(primer.clone())
     env = make_collect_env(cfg, env, steps, primer)
+    # with several envs, each collector batch [num_envs, steps] is stored env after env: sequences follow one env
+    num_envs = cfg.collector.get("num_envs", 1) if crail.needs("sequences") else 1
     transitions, sequences = make_replay_buffers(
         cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len, sequence_sampler=agent.sequence_sampler,
-        device=cfg.device,
+        device=cfg.device, num_envs=num_envs, steps_per_env=cfg.collector.frames_per_batch // num_envs,
     )
     return env, eval_env, crail, transitions, sequences
 

@@ -10,7 +10,10 @@ from torchrl.envs import SerialEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from crail_torchrl.envs import make_env
-from crail_torchrl.learner import CRAIL
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from crail_torchrl.learner import CRAIL, EpisodeWindowSampler, make_replay_buffers, sample_sequences
 from crail_torchrl.modules import halfcheetah_cpg
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -74,9 +77,85 @@ def test_the_recipe_collects_from_two_envs_into_one_buffer(tmp_path):
 @pytest.mark.parametrize("overrides,message", [
     (["collector.num_envs=0"], "collector.num_envs must be a positive integer, got 0"),
     (["collector.num_envs=3"], "frames_per_batch=20 must be a multiple of collector.num_envs=3"),
-    (["collector.num_envs=2", "experiment=cpg"], "train on sequences of T consecutive steps"),
+    (["collector.num_envs=2", "experiment=cpg", "agent.sequence_sampler=slice"],
+     "which agent.sequence_sampler='slice' reads as one trajectory"),
+    (["collector.num_envs=2", "experiment=cpg", "buffer.capacity=1010"],
+     "buffer.capacity=1010 must be a multiple of collector.frames_per_batch=20"),
+    (["collector.num_envs=2", "experiment=cpg", "collector.init_random_frames=30"],
+     "collector.init_random_frames=30 must be a multiple of collector.frames_per_batch=20"),
     (["collector.num_envs=2", "collector.parallel=maybe", "experiment=single"], "collector.parallel must be true or false"),
 ])
 def test_bad_parallel_collection_settings_are_named(tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
         train.preflight(config(tmp_path, *overrides))
+
+
+def _interleaved(num_envs, steps_per_env, batches, episode=1000):
+    """What a collector over ``num_envs`` envs writes: batches [num_envs, steps_per_env], flattened env after
+    env. ``x`` = 100 * env + the env's own step; every env's episodes last ``episode`` steps."""
+    rows = []
+    for k in range(batches):
+        env = torch.arange(num_envs)[:, None].expand(num_envs, steps_per_env)
+        t = k * steps_per_env + torch.arange(steps_per_env)[None].expand(num_envs, steps_per_env)
+        rows.append(TensorDict({"x": (100 * env + t).float(), ("collector", "traj_ids"): env + num_envs * (t // episode),
+                                ("next", "done"): (t % episode == episode - 1)[..., None]},
+                               [num_envs, steps_per_env]).reshape(-1))
+    return torch.cat(rows)
+
+
+def _consecutive_until_done(batch, T):
+    """Each window's env and steps: one env, consecutive steps up to its first done (the loss masks the rest)."""
+    x, done = batch["x"].reshape(-1, T), batch["next", "done"].reshape(-1, T)
+    env, step = x // 100, x % 100
+    for k in range(x.shape[0]):
+        end = int(done[k].float().argmax()) + 1 if done[k].any() else T
+        assert (env[k, :end] == env[k, 0]).all(), f"window {k} mixes two envs: {x[k]}"
+        assert (step[k, :end].diff() == 1).all(), f"window {k} skips or repeats a step of its env: {x[k]}"
+    return env, step
+
+
+def test_the_window_sampler_follows_one_env_through_interleaved_batches():
+    sampler = EpisodeWindowSampler(5, num_envs=2, steps_per_env=3)
+    # by hand: batch 0 holds env 0's steps 0-2 at 0-2 and env 1's at 3-5; batch 1 env 0's steps 3-5 at 6-8,
+    # env 1's at 9-11; so env 1's step 4 is at 10 and env 0's step 7 at 12 + 1 = 13
+    assert sampler.window_index(torch.tensor(1), torch.tensor(4)).item() == 10
+    assert sampler.window_index(torch.tensor(0), torch.tensor(7)).item() == 13
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(48), sampler=sampler, batch_size=5 * 40)
+    rb.extend(_interleaved(2, 3, 4))  # 12 steps per env, no episode end
+    env, step = _consecutive_until_done(rb.sample(), 5)
+    assert set(env[:, 0].tolist()) == {0.0, 1.0} and step.max() == 11 and step.min() == 0
+
+
+def test_the_window_sampler_wraps_a_full_storage_env_by_env():
+    sampler = EpisodeWindowSampler(4, num_envs=2, steps_per_env=3)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(12), sampler=sampler, batch_size=4 * 50)
+    # 3 batches into room for 2: batch 2 (steps 6-8) overwrote batch 0 (steps 0-2); episodes of 6 steps, so a
+    # window may start at steps 3-5 and run into step 6 only after step 5's done, and windows that run from
+    # step 8 (newest) into step 3 (oldest) across the write cursor are refused
+    rb.extend(_interleaved(2, 3, 3, episode=6))
+    env, step = _consecutive_until_done(rb.sample(), 4)
+    assert set(step[:, 0].tolist()) <= {3.0, 4.0, 5.0}  # starts at 6, 7, 8 reach step 3 before any done
+
+
+def test_whole_batches_are_needed_with_several_envs():
+    with pytest.raises(ValueError, match="capacity=100 must be a multiple of num_envs \\* steps_per_env"):
+        make_replay_buffers(100, 8, 2, 5, sequence_sampler="window", num_envs=3, steps_per_env=11)
+    with pytest.raises(ValueError, match="use sequence_sampler='window'"):
+        make_replay_buffers(120, 8, 2, 5, sequence_sampler="slice", num_envs=2, steps_per_env=10)
+    with pytest.raises(ValueError, match="needs steps_per_env"):
+        EpisodeWindowSampler(5, num_envs=2)
+
+
+def test_reinforce_and_the_cpg_train_on_sequences_from_two_envs(tmp_path):
+    cfg = config(tmp_path, "experiment=cpg", "collector.num_envs=2", "collector.parallel=false", "agent.seq_len=8",
+                 "agent.num_sequences=2", "collector.updates_per_frame=0.2", "eval.episodes=0")
+    result = train.run(cfg)
+    assert result["frames"] == 40
+    env, _, crail, transitions, sequences = train.build(cfg)
+    train.load_checkpoint(tmp_path, crail, transitions)
+    assert all(m.num_updates > 0 for m in crail.modules.values()), {n: m.num_updates for n, m in crail.modules.items()}
+    batch = sample_sequences(sequences).reshape(2, 8)
+    steps, done = batch["step_count"].squeeze(-1), batch["next", "done"].squeeze(-1)
+    for k in range(2):  # one env's consecutive steps, up to its episode's end (T = 8 steps per episode)
+        end = int(done[k].float().argmax()) + 1 if done[k].any() else 8
+        assert (steps[k, :end].diff() == 1).all(), steps[k]

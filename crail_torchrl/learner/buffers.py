@@ -48,6 +48,8 @@ def make_replay_buffers(
     traj_key: NestedKey = ("collector", "traj_ids"),
     sequence_sampler: str = "slice",
     device: torch.device | str | None = None,
+    num_envs: int = 1,
+    steps_per_env: int | None = None,
 ) -> tuple[TensorDictReplayBuffer, TensorDictReplayBuffer]:
     """Two :class:`CheckedReplayBuffer` s (``TensorDictReplayBuffer`` s that refuse NaN and inf) over one
     ``LazyTensorStorage``.
@@ -73,6 +75,12 @@ def make_replay_buffers(
         device: where the storage lives (``LazyTensorStorage(device=)``);
             samples come out on it. Defaults to ``None``: the device of the
             first data written.
+        num_envs (int): envs whose steps every write interleaves (a collector
+            batch ``[num_envs, steps_per_env]``, flattened): the window
+            sampler then follows one env per sequence. Needs
+            ``sequence_sampler="window"`` when above 1. Defaults to 1.
+        steps_per_env (int, optional): steps of one env per write
+            (``frames_per_batch / num_envs``); needed when ``num_envs > 1``.
 
     Examples:
         >>> import torch
@@ -89,12 +97,21 @@ def make_replay_buffers(
             raise ValueError(f"{name} must be >= 1, got {value!r}.")
     if sequence_sampler not in SEQUENCE_SAMPLERS:
         raise ValueError(f"Unknown sequence_sampler {sequence_sampler!r}; valid samplers: {list(SEQUENCE_SAMPLERS)}.")
+    if num_envs > 1 and sequence_sampler != "window":
+        raise ValueError(
+            f"num_envs={num_envs} interleaves the envs' steps in the storage, which sequence_sampler={sequence_sampler!r} "
+            "reads as one trajectory; use sequence_sampler='window', which follows one env per sequence.")
+    if num_envs > 1 and (steps_per_env is None or capacity % (num_envs * steps_per_env)):
+        raise ValueError(
+            f"with num_envs={num_envs}, capacity={capacity} must be a multiple of num_envs * steps_per_env "
+            f"(steps_per_env={steps_per_env}: the frames of one collector batch), so that every env keeps its "
+            "place in the storage when it wraps.")
     storage = LazyTensorStorage(capacity, device="auto" if device is None else device)
     transitions = CheckedReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size)
     if sequence_sampler == "slice":
         sampler = SliceSampler(slice_len=seq_len, traj_key=traj_key, strict_length=True)
     else:
-        sampler = EpisodeWindowSampler(seq_len, traj_key=traj_key)
+        sampler = EpisodeWindowSampler(seq_len, traj_key=traj_key, num_envs=num_envs, steps_per_env=steps_per_env)
     sequences = CheckedReplayBuffer(storage=storage, sampler=sampler, batch_size=num_sequences * seq_len)
     return transitions, sequences
 

@@ -28,6 +28,16 @@ class EpisodeWindowSampler(Sampler):
     before the first done: this is the write cursor of a full circular
     storage, where the newest step meets the oldest one, or a resumed run.
 
+    **Several envs.** A collector over ``num_envs`` envs yields batches of
+    shape ``[num_envs, steps_per_env]``; flattened into the storage, each
+    batch holds one block of ``steps_per_env`` consecutive steps per env,
+    env after env. A window then follows one env: its step ``j`` after
+    env-time ``tau`` of env ``e`` is at storage index
+    ``((tau + j) // steps_per_env) * B + e * steps_per_env + (tau + j) % steps_per_env``,
+    with ``B = num_envs * steps_per_env`` the frames of a batch. Every write
+    must be a whole batch of that layout, and the capacity a multiple of
+    ``B``. With one env this is the storage order itself.
+
     Args:
         seq_len (int): T.
 
@@ -35,6 +45,9 @@ class EpisodeWindowSampler(Sampler):
         traj_key: the trajectory id written by torchrl's collectors.
         done_key: the done flag of a step.
         max_tries (int): redraws of rejected windows before giving up.
+        num_envs (int): envs whose steps each write interleaves, in blocks. Defaults to 1.
+        steps_per_env (int, optional): the steps of one env in each write
+            (``frames_per_batch / num_envs``); needed when ``num_envs > 1``.
 
     Examples:
         >>> import torch
@@ -50,12 +63,25 @@ class EpisodeWindowSampler(Sampler):
     """
 
     def __init__(self, seq_len: int, *, traj_key: NestedKey = ("collector", "traj_ids"), done_key: NestedKey = ("next", "done"),
-                 max_tries: int = 100) -> None:
+                 max_tries: int = 100, num_envs: int = 1, steps_per_env: int | None = None) -> None:
         super().__init__()
         if int(seq_len) < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len!r}.")
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs!r}.")
+        if num_envs > 1 and (steps_per_env is None or int(steps_per_env) < 1):
+            raise ValueError(f"num_envs={num_envs} needs steps_per_env >= 1 (frames_per_batch / num_envs), got {steps_per_env!r}.")
         self.seq_len = int(seq_len)
         self.traj_key, self.done_key, self.max_tries = traj_key, done_key, int(max_tries)
+        self.num_envs = int(num_envs)
+        self.steps_per_env = int(steps_per_env) if num_envs > 1 and steps_per_env is not None else None
+
+    def window_index(self, env: torch.Tensor, env_time: torch.Tensor) -> torch.Tensor:
+        """The storage index of step ``env_time`` of env ``env`` (before the wrap at the capacity)."""
+        if self.steps_per_env is None:
+            return env_time
+        b = self.steps_per_env
+        return (env_time // b) * (self.num_envs * b) + env * b + env_time % b
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         T = self.seq_len
@@ -63,15 +89,22 @@ class EpisodeWindowSampler(Sampler):
             raise ValueError(f"batch_size={batch_size} must be a multiple of seq_len={T}.")
         n, capacity = len(storage), storage.max_size
         full = n >= capacity
-        if n < T:
-            raise RuntimeError(f"the storage holds {n} steps, fewer than seq_len={T}.")
+        per_batch = self.num_envs * (self.steps_per_env or 1)
+        if capacity % per_batch or n % per_batch:
+            raise RuntimeError(
+                f"with num_envs={self.num_envs} blocks of steps_per_env={self.steps_per_env}, the capacity ({capacity}) "
+                f"and the stored steps ({n}) must be multiples of {per_batch}: write whole collector batches.")
+        length = n // self.num_envs  # steps stored per env
+        if length < T:
+            raise RuntimeError(f"the storage holds {length} steps per env, fewer than seq_len={T}.")
         k = batch_size // T
         offsets = torch.arange(T)
         index = torch.empty(k, T, dtype=torch.long)
         todo = torch.arange(k)
         for _ in range(self.max_tries):
-            starts = torch.randint(n if full else n - T + 1, (len(todo),))
-            candidate = (starts[:, None] + offsets) % capacity
+            starts = torch.randint(length if full else length - T + 1, (len(todo),))
+            envs = torch.zeros_like(starts) if self.num_envs == 1 else torch.randint(self.num_envs, (len(todo),))
+            candidate = self.window_index(envs[:, None], starts[:, None] + offsets) % capacity
             data = storage[candidate.reshape(-1)]
             ids = data.get(self.traj_key).reshape(len(todo), T)
             done = data.get(self.done_key).reshape(len(todo), T)

@@ -57,7 +57,8 @@ agent:
 
 collector:
   total_frames: 6000         # environment steps in all
-  num_envs: 1                # envs stepped side by side into the one buffer (1: a single env, as the paper)
+  num_envs: 1                # envs stepped side by side into the one buffer (1: a single env, as the paper); with
+                             # sequence modules, capacity and frame counts must be multiples of frames_per_batch
   parallel: true             # with num_envs > 1: torchrl ParallelEnv (one process per env) | false: SerialEnv
   frames_per_batch: 50       # steps collected between update phases
   updates_per_frame: 1.0     # gradient updates of every module per collected step (Alg. 1: one per step)
