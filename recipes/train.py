@@ -36,7 +36,7 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from hydra.experimental.callback import Callback  # noqa: E402
 from hydra.types import RunMode  # noqa: E402
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write  # noqa: E402
-from torchrl.collectors import Collector  # noqa: E402
+from torchrl.collectors import Collector, MultiSyncCollector  # noqa: E402
 from torchrl.envs import ParallelEnv, SerialEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.record.loggers import CSVLogger, get_logger  # noqa: E402
@@ -123,16 +123,30 @@ def validate(cfg: DictConfig) -> None:
     num_envs = cfg.collector.get("num_envs", 1)
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"collector.num_envs must be a positive integer, got {num_envs!r}.")
+    workers = cfg.collector.get("workers", 1)
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"collector.workers must be a positive integer, got {workers!r}.")
+    if workers > 1 and num_envs > 1:
+        raise ValueError(f"collector.workers={workers} and collector.num_envs={num_envs}: choose one way to collect "
+                         "in parallel (several env processes in one collector, or several collector processes).")
+    if workers > 1 and cfg.collector.frames_per_batch % workers:
+        raise ValueError(f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
+                         f"collector.workers={workers} (each worker collects frames_per_batch / workers steps a batch).")
+    if workers > 1 and mass_change_frame(cfg) is not None:
+        raise ValueError(f"mass_change needs collector.workers=1 (it scales the mass of one env), got {workers}.")
+    streams = num_envs * workers  # envs whose steps each batch interleaves
     if num_envs > 1:
         if cfg.collector.frames_per_batch % num_envs:
             raise ValueError(f"collector.frames_per_batch={cfg.collector.frames_per_batch} must be a multiple of "
                              f"collector.num_envs={num_envs} (each env steps frames_per_batch / num_envs times a batch).")
         if not isinstance(cfg.collector.get("parallel", True), bool):
             raise ValueError(f"collector.parallel must be true or false, got {cfg.collector.parallel!r}.")
+    if streams > 1:
+        setting = f"collector.num_envs={num_envs}" if num_envs > 1 else f"collector.workers={workers}"
         sequence_modules = [d for d in cfg.experiment.modules if parse_module(d)[0] == "reinforce"] + list(cfg.experiment.fixed)
         if sequence_modules and cfg.agent.sequence_sampler != "window":
             raise ValueError(
-                f"collector.num_envs={num_envs} interleaves the envs' steps in the one buffer, but modules "
+                f"{setting} interleaves the envs' steps in the one buffer, but modules "
                 f"{sequence_modules} of experiment={cfg.experiment.name} train on sequences of T consecutive steps, "
                 f"which agent.sequence_sampler={cfg.agent.sequence_sampler!r} reads as one trajectory; use "
                 "agent.sequence_sampler=window (it follows one env per sequence) or collector.num_envs=1."
@@ -143,11 +157,11 @@ def validate(cfg: DictConfig) -> None:
                 value = OmegaConf.select(cfg, key)
                 if value % fpb:
                     raise ValueError(
-                        f"with collector.num_envs={num_envs} and modules {sequence_modules} that train on sequences, "
+                        f"with {setting} and modules {sequence_modules} that train on sequences, "
                         f"{key}={value} must be a multiple of collector.frames_per_batch={fpb}: every write to the "
                         "buffer must be a whole collector batch, so that each env's steps keep their place."
                     )
-        if mass_change_frame(cfg) is not None:
+        if num_envs > 1 and mass_change_frame(cfg) is not None:
             raise ValueError(f"mass_change needs collector.num_envs=1 (it scales the mass of one env), got {num_envs}.")
 
 
@@ -331,9 +345,7 @@ def make_fixed_controllers(cfg: DictConfig, env) -> dict:
 def build(cfg: DictConfig):
     """The envs, the learner and the two views of the replay buffer."""
     exp, agent = cfg.experiment, cfg.agent
-    # Alg. 2 (episodic) runs episodes of T steps (its line 7); stepwise runs keep the task's own limit
-    steps = cfg.env.max_episode_steps
-    steps = agent.seq_len if steps is None and exp.mode == "episodic" else steps
+    steps = episode_steps(cfg)  # Alg. 2 (episodic) runs episodes of T steps; stepwise runs keep the task's own limit
     env = make_env(cfg.env.task, cfg.env.backend, seed=cfg.seed, max_episode_steps=steps)
     eval_env = make_env(cfg.env.task, cfg.env.backend, seed=cfg.seed + 1000, max_episode_steps=cfg.eval.max_episode_steps)
     spec = env.full_action_spec["action"]
@@ -355,8 +367,8 @@ def build(cfg: DictConfig):
         env.append_transform(primer)
         eval_env.append_transform(primer.clone())
     env = make_collect_env(cfg, env, steps, primer)
-    # with several envs, each collector batch [num_envs, steps] is stored env after env: sequences follow one env
-    num_envs = cfg.collector.get("num_envs", 1) if crail.needs("sequences") else 1
+    # with several envs or workers, each collector batch [envs, steps] is stored env after env: sequences follow one env
+    num_envs = cfg.collector.get("num_envs", 1) * cfg.collector.get("workers", 1) if crail.needs("sequences") else 1
     transitions, sequences = make_replay_buffers(
         cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len, sequence_sampler=agent.sequence_sampler,
         device=cfg.device, num_envs=num_envs, steps_per_env=cfg.collector.frames_per_batch // num_envs,
@@ -372,19 +384,36 @@ def make_collect_env(cfg: DictConfig, env, max_episode_steps, primer=None):
     if num_envs == 1:
         return env
     env.close()
-    makers = [functools.partial(_primed_env, cfg.env.task, cfg.env.backend, cfg.seed + 10007 * i, max_episode_steps,
-                                primer) for i in range(num_envs)]
     batched = ParallelEnv if cfg.collector.get("parallel", True) else SerialEnv
-    out = batched(num_envs, makers)
+    out = batched(num_envs, env_makers(cfg, num_envs, max_episode_steps, primer))
     out.task_id = env.task_id
     return out
 
 
-def _primed_env(task, backend, seed, max_episode_steps, primer):
-    env = make_env(task, backend, seed=seed, max_episode_steps=max_episode_steps)
-    if primer is not None:
-        env.append_transform(primer.clone())
-    return env
+def env_makers(cfg: DictConfig, count: int, max_episode_steps, primer=None) -> list:
+    """``count`` picklable env makers, env ``i`` seeded ``seed + 10007 * i``, each with its own copy of ``primer``."""
+    return [functools.partial(make_env, cfg.env.task, cfg.env.backend, cfg.seed + 10007 * i,
+                              max_episode_steps=max_episode_steps, transform=None if primer is None else primer.clone())
+            for i in range(count)]
+
+
+def make_collector(cfg: DictConfig, env, policy, frames: int, worker_envs: list | None = None):
+    """torchrl's ``Collector`` over ``env``, or with ``worker_envs`` a ``MultiSyncCollector`` that steps each of them
+    in its own process and stacks their steps, ``[workers, frames_per_batch / workers]``: every batch holds the
+    same number of steps of every worker, the layout the window sampler follows. Envs on the CPU; the policy, the
+    data it stores and the updates on ``cfg.device``."""
+    kwargs = dict(frames_per_batch=min(cfg.collector.frames_per_batch, frames), total_frames=frames,
+                  exploration_type=ExplorationType.RANDOM, env_device="cpu", policy_device=cfg.device,
+                  storing_device=cfg.device, trust_policy=isinstance(policy, UniformRandomPolicy))  # no parameters
+    if worker_envs is None:
+        return Collector(env, policy, **kwargs)
+    return MultiSyncCollector(worker_envs, policy, cat_results="stack", **kwargs)
+
+
+def episode_steps(cfg: DictConfig) -> int | None:
+    """The training episodes' step limit: ``env.max_episode_steps``, or T in episodic experiments (Alg. 2, line 7)."""
+    steps = cfg.env.max_episode_steps
+    return cfg.agent.seq_len if steps is None and cfg.experiment.mode == "episodic" else steps
 
 
 def mass_change_frame(cfg: DictConfig) -> int | None:
@@ -641,24 +670,27 @@ def run(cfg: DictConfig) -> dict:
     bar = tqdm.tqdm(total=total, initial=counters["frames"], disable=not cfg.logger.progress, unit="frame", dynamic_ncols=True)
     random_left = max(0, min(cfg.collector.init_random_frames - counters["frames"], remaining))
 
+    workers = cfg.collector.get("workers", 1)
+    worker_envs = None if workers == 1 else env_makers(cfg, workers, episode_steps(cfg), crail.mixture.make_tensordict_primer())
+
     def batches():
         """The warm-up's uniform random frames (true density stored), then the mixture's; trajectory
         ids continue those already stored, across both collectors."""
         offset = traj_offset
-        for policy, frames in ((UniformRandomPolicy(spec), random_left), (crail.mixture, remaining - random_left)):
+        # workers in other processes get the mixture with every loss it reads V_i from, and so all its state
+        acting = crail.mixture if worker_envs is None else crail.acting_policy()
+        for policy, frames in ((UniformRandomPolicy(spec), random_left), (acting, remaining - random_left)):
             if frames <= 0:
                 continue
-            # envs on the CPU; the policy, the data it stores and the updates on cfg.device
-            collector = Collector(env, policy, frames_per_batch=min(cfg.collector.frames_per_batch, frames),
-                                  total_frames=frames, exploration_type=ExplorationType.RANDOM,
-                                  env_device="cpu", policy_device=cfg.device, storing_device=cfg.device,
-                                  trust_policy=isinstance(policy, UniformRandomPolicy))  # no parameters to place
+            collector = make_collector(cfg, env, policy, frames, worker_envs)
             top = offset
             for data in collector:
                 ids = data["collector", "traj_ids"] + offset
                 data.set(("collector", "traj_ids"), ids)
                 top = max(top, int(ids.max()) + 1)
                 yield data
+                if worker_envs is not None:  # the workers act with the parameters of the updates just made
+                    collector.update_policy_weights_()
             collector.shutdown()
             offset = top
 

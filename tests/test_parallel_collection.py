@@ -159,3 +159,35 @@ def test_reinforce_and_the_cpg_train_on_sequences_from_two_envs(tmp_path):
     for k in range(2):  # one env's consecutive steps, up to its episode's end (T = 8 steps per episode)
         end = int(done[k].float().argmax()) + 1 if done[k].any() else 8
         assert (steps[k, :end].diff() == 1).all(), steps[k]
+
+
+def test_two_collector_workers_feed_the_one_buffer_and_act_with_the_latest_parameters(tmp_path):
+    cfg = config(tmp_path, "experiment=cpg", "collector.workers=2", "agent.seq_len=8", "agent.num_sequences=2",
+                 "collector.updates_per_frame=0.2", "eval.episodes=0")
+    result = train.run(cfg)
+    assert result["frames"] == 40
+    env, _, crail, transitions, sequences = train.build(cfg)
+    train.load_checkpoint(tmp_path, crail, transitions)
+    assert len(transitions) == 40 and all(m.num_updates > 0 for m in crail.modules.values())
+    data = transitions.storage[:40]
+    assert data["collector", "traj_ids"].reshape(2, 2, 10)[:, 0].unique().numel() >= 2  # each worker its own trajectories
+    batch = sample_sequences(sequences).reshape(2, 8)
+    steps, done = batch["step_count"].squeeze(-1), batch["next", "done"].squeeze(-1)
+    for k in range(2):
+        end = int(done[k].float().argmax()) + 1 if done[k].any() else 8
+        assert (steps[k, :end].diff() == 1).all(), steps[k]
+    # the workers act with the parameters the main process holds after update_policy_weights_()
+    collector = train.make_collector(cfg, env, crail.acting_policy(), 40,
+                                     train.env_makers(cfg, 2, 8, crail.mixture.make_tensordict_primer()))
+    try:
+        with torch.no_grad():  # V_cpg far above every other value: Eq. 2 puts all the weight on the CPG
+            for name, p in crail.modules["cpg"].loss.named_parameters():
+                if name.startswith("value_network") and name.endswith("bias") and p.numel() == 1:
+                    p.fill_(1e3)
+        collector.update_policy_weights_()
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    cpg = list(crail.modules).index("cpg")
+    assert batch.shape == torch.Size([2, 10])
+    assert (batch["mixture_weights"][..., cpg] > 0.99).all(), batch["mixture_weights"][..., cpg]

@@ -21,6 +21,7 @@ from torchrl.envs import (
     InitTracker,
     RewardSum,
     StepCounter,
+    Transform,
     TransformedEnv,
 )
 
@@ -77,6 +78,7 @@ def make_env(
     *,
     device: torch.device | str = "cpu",
     max_episode_steps: int | None = None,
+    transform: Transform | None = None,
     **options: Any,
 ) -> TransformedEnv:
     """Builds a TorchRL env for one of the paper's tasks.
@@ -93,6 +95,11 @@ def make_env(
         max_episode_steps (int, optional): truncates episodes after this
             many steps (``StepCounter(max_steps=...)``). The backends' own
             limits (1000 steps for all eight tasks) still apply.
+        transform (Transform, optional): appended last, e.g. a mixture's
+            ``make_tensordict_primer()`` (its state per env). Give each env
+            its own (``.clone()``). ``functools.partial(make_env, ...,
+            transform=...)`` pickles, so it can make the envs of collector
+            worker processes.
         **options: passed to ``GymEnv`` or ``DMControlEnv``
             (for example ``frame_skip``).
 
@@ -127,6 +134,8 @@ def make_env(
         transforms.append(ActionScaling())
     transforms += [InitTracker(), StepCounter(max_steps=max_episode_steps), RewardSum()]
     env = TransformedEnv(base, Compose(*transforms))
+    if transform is not None:
+        env.append_transform(transform)
     if seed is not None:
         env.set_seed(seed)
     env.task_id = task_id

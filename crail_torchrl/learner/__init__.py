@@ -1,4 +1,5 @@
 """The CRAIL learner: modules, their mixture, and the update of all of them from one buffer."""
+from crail_torchrl.learner.acting import ActingPolicy
 from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, CheckedReplayBuffer, make_replay_buffers, sample_sequences
 from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, grad_clips, parse_module, step_size, step_sizes
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
@@ -7,6 +8,7 @@ from crail_torchrl.learner.wiring import make_mixture
 
 __all__ = [
     "ALGORITHMS",
+    "ActingPolicy",
     "CRAIL",
     "CheckedReplayBuffer",
     "DEFAULT_LR",

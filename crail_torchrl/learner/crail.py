@@ -11,6 +11,7 @@ from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
+from crail_torchrl.learner.acting import ActingPolicy
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, compile_per_instance
 from crail_torchrl.modules import MixtureActor, StochasticActor, make_actor, make_critic
 from crail_torchrl.networks import PRESETS, RBF_LR, NormalizedRBF, fit_rbf_inputs
@@ -476,6 +477,11 @@ class CRAIL:
                 f"sequences must be [K, T] or a flat batch of K * T={self.seq_len} steps, got {tuple(batch.shape)}."
             )
         return batch.reshape(-1, self.seq_len)
+
+    def acting_policy(self) -> ActingPolicy:
+        """The mixture, wrapped with every module's loss so that its parameters and buffers are all that
+        pi_bar reads (the V_i of Eq. 2 included): the policy to give collectors that act in other processes."""
+        return ActingPolicy(self.mixture, {name: m.loss for name, m in self.modules.items()})
 
     # --------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:

@@ -60,6 +60,8 @@ collector:
   num_envs: 1                # envs stepped side by side into the one buffer (1: a single env, as the paper); with
                              # sequence modules, capacity and frame counts must be multiples of frames_per_batch
   parallel: true             # with num_envs > 1: torchrl ParallelEnv (one process per env) | false: SerialEnv
+  workers: 1                 # collector processes, one env each, feeding the one buffer (torchrl MultiSyncCollector;
+                             # the policy's parameters are sent to them after every update phase); not with num_envs > 1
   frames_per_batch: 50       # steps collected between update phases
   updates_per_frame: 1.0     # gradient updates of every module per collected step (Alg. 1: one per step)
   init_random_frames: 0      # uniform random actions first, and no updates until then (torchrl's
