@@ -1,4 +1,6 @@
-"""The CRAIL learner: modules, their mixture, and the update of all of them from one buffer."""
+"""The CRAIL learner: modules, their mixture, and the update of all of them from one buffer (in the training
+loop, or asynchronously: :class:`AsyncLearners`)."""
+from crail_torchrl.learner.async_learners import VERSION_KEY, AsyncLearners, LearnerError
 from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, CheckedReplayBuffer, make_replay_buffers, sample_sequences
 from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, grad_clips, parse_module, step_size, step_sizes
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
@@ -7,14 +9,17 @@ from crail_torchrl.learner.wiring import make_mixture
 
 __all__ = [
     "ALGORITHMS",
+    "AsyncLearners",
     "CRAIL",
     "CheckedReplayBuffer",
     "DEFAULT_LR",
     "EpisodeWindowSampler",
+    "LearnerError",
     "LearningModule",
     "NonFiniteLossError",
     "PAPER_MODULES",
     "SEQUENCE_SAMPLERS",
+    "VERSION_KEY",
     "grad_clips",
     "make_mixture",
     "make_replay_buffers",

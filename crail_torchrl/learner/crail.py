@@ -134,7 +134,16 @@ class CRAIL:
         self.mixture = mixture
         self.seq_len = int(seq_len)
         self.bc_states = bc_states
+        self.compile = compile
         self._sample_bc = compile_per_instance(self._sample_behaviour) if compile else self._sample_behaviour
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickles without the compiled BC sampling (a compiled function does not pickle); unpickling compiles it again."""
+        return {k: v for k, v in self.__dict__.items() if k != "_sample_bc"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._sample_bc = compile_per_instance(self._sample_behaviour) if self.compile else self._sample_behaviour
 
     @classmethod
     def build(

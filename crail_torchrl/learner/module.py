@@ -77,6 +77,14 @@ class LearningModule:
             raise ValueError(f"Unknown algorithm {self.algorithm!r}; valid algorithms: {list(ALGORITHMS)}.")
         self._losses = compile_per_instance(self._loss_terms) if self.compile else self._loss_terms
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickles without the compiled loss (a compiled function does not pickle); unpickling compiles it again."""
+        return {k: v for k, v in self.__dict__.items() if k != "_losses"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._losses = compile_per_instance(self._loss_terms) if self.compile else self._loss_terms
+
     @property
     def data(self) -> str:
         """``"transitions"`` (SAC, SAC2, DPG) or ``"sequences"`` (REINFORCE, fixed controllers)."""

@@ -1,0 +1,350 @@
+"""Asynchronous module learners: every group of modules trains on its own clock from the shared replay data.
+
+The paper's section 5: "the modules with the RBF networks had to wait until the
+modules with deep neural networks completed their computations". Here each group
+of modules trains in a worker of its own (a process on this machine, or a Ray task
+anywhere on a Ray cluster); the main process collects with the mixture of the
+modules' latest published parameters and stores the data.
+
+Data, parameters and versions flow like this:
+
+- The main process stores every batch in the replay data that all learners
+  sample (:mod:`~crail_torchrl.learner.async_transport`), and raises the update
+  ceiling: each module may have made at most ``floor(allowance)`` updates,
+  ``allowance`` = updates_per_frame x the frames collected since updates began,
+  the number of updates the synchronous loop would have made.
+- A learner updates each of its modules that is under the ceiling, one update per
+  step (SAC and DPG on a batch of transitions, REINFORCE and the fixed controllers'
+  V on a batch of sequences, with one BC sample of the mixture per batch, as
+  :meth:`CRAIL.update`). After every ``sync_every`` updates of a module it
+  publishes the module's loss state, whose version is the module's update count,
+  and pulls the other modules' latest published states.
+- Before every batch the main process pulls the latest published state of every
+  module into its mixture; the versions that acted on a batch are stored with it
+  (:data:`VERSION_KEY`, ``[*batch, M]``, ``-1`` for frames no module acted on).
+"""
+from __future__ import annotations
+
+import io
+import math
+import time
+import traceback
+import warnings
+from typing import Callable, Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import TensorDictReplayBuffer
+
+from crail_torchrl.learner.async_transport import Buffers, Control, LearnerEnd, RayTransport, Report, SharedMemoryTransport
+from crail_torchrl.learner.crail import CRAIL
+from crail_torchrl.learner.module import LearningModule
+
+__all__ = ["AsyncLearners", "BACKENDS", "GROUPINGS", "LearnerError", "VERSION_KEY", "approximator", "resolve_groups"]
+
+BACKENDS = ("processes", "ray")
+# one worker per module | per approximator (the fixed controllers together) | one worker for all modules
+GROUPINGS = ("module", "approximator", "all")
+VERSION_KEY = "module_versions"
+IDLE_SECONDS = 0.002  # a learner with nothing to update waits this long before it looks again
+IDLE_PULL_SECONDS = 0.05  # and pulls the other modules' states at most this often meanwhile
+
+
+class LearnerError(RuntimeError):
+    """A learner worker failed; the message holds its modules and its traceback."""
+
+
+def approximator(module: LearningModule) -> str:
+    """The approximator of a module built by :meth:`CRAIL.build` (``"rbf"`` for ``sac_rbf``); ``"fixed"`` for
+    the fixed controllers."""
+    return "fixed" if module.algorithm == "fixed" else module.name.removeprefix(f"{module.algorithm}_")
+
+
+def resolve_groups(approximators: Mapping[str, str], groups: str | Sequence[Sequence[str]], key: str = "groups") -> list[list[str]]:
+    """Which modules share a worker.
+
+    Args:
+        approximators (mapping): module name -> its approximator (:func:`approximator`), in mixture order.
+        groups: ``"module"`` (a worker each), ``"approximator"`` (a worker per approximator, the
+            fixed controllers together), ``"all"`` (one worker), or a list of lists of module
+            names that holds every module once.
+        key (str): the name of ``groups`` in error messages.
+
+    Examples:
+        >>> resolve_groups({"sac_nn": "nn", "sac_rbf": "rbf", "dpg_nn": "nn"}, "approximator")
+        [['sac_nn', 'dpg_nn'], ['sac_rbf']]
+    """
+    names = list(approximators)
+    if isinstance(groups, str):
+        if groups not in GROUPINGS:
+            raise ValueError(f"Unknown {key} {groups!r}; valid: {list(GROUPINGS)} or a list of lists of module names {names}.")
+        if groups == "module":
+            return [[n] for n in names]
+        if groups == "all":
+            return [names]
+        by: dict[str, list[str]] = {}
+        for name in names:
+            by.setdefault(approximators[name], []).append(name)
+        return list(by.values())
+    out = [list(g) for g in groups] if isinstance(groups, Sequence) and all(isinstance(g, Sequence) and not isinstance(g, str)
+                                                                             for g in groups) else None
+    listed = [n for g in out or [] for n in g]
+    if out is None or any(not g for g in out) or sorted(listed) != sorted(names):
+        raise ValueError(
+            f"{key}={groups!r} must be one of {list(GROUPINGS)} or a list of non-empty lists that holds every module "
+            f"once; the modules are {names}" + (f" (unknown: {sorted(set(listed) - set(names))})" if set(listed) - set(names) else "")
+            + (f" (missing: {sorted(set(names) - set(listed))})" if out is not None and set(names) - set(listed) else "") + "."
+        )
+    return out
+
+
+# ----------------------------------------------------------------------------- a learner
+def run_learner(index: int, blob: bytes, group: Sequence[str], end: LearnerEnd, sync_every: int, seed: int, threads: int) -> None:
+    """One worker: trains the modules ``group`` of the learner saved in ``blob`` until told to stop.
+
+    Runs in a worker process or a Ray task. An error is reported (``("error", index, traceback)``)
+    before it is raised again.
+    """
+    try:
+        _train(index, blob, group, end, sync_every, seed, threads)
+    except BaseException:
+        end.report(("error", index, traceback.format_exc()))
+        raise
+
+
+def _train(index: int, blob: bytes, group: Sequence[str], end: LearnerEnd, sync_every: int, seed: int, threads: int) -> None:
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)  # as the training loop: tiny importance weights make denormal floats
+    torch.manual_seed(seed)
+    warnings.filterwarnings("ignore", category=DeprecationWarning, module="torchrl|tensordict")
+    crail: CRAIL = torch.load(io.BytesIO(blob), weights_only=False)
+    own = [crail.modules[n] for n in group]
+    held = {n: m.num_updates for n, m in crail.modules.items() if n not in group}  # the other modules' versions here
+    for module in own:
+        end.publish(module)
+    end.report(("ready", index))
+    terms: dict[str, dict[str, list[float]]] = {m.name: {} for m in own}
+    answered, pulled = 0, time.monotonic()
+    while end.parent_alive():
+        control = end.control()
+        if control.request > answered:  # a checkpoint: the live states of this worker's modules
+            answered = control.request
+            end.report(("state", index, answered, _states(own)))
+        if control.stop:
+            break
+        ready = [] if control.paused else [m for m in own if m.num_updates < math.floor(control.allowance)]
+        batches = {data: end.sample(data) for data in dict.fromkeys(m.data for m in ready)}
+        ready = [m for m in ready if batches[m.data] is not None]
+        if not ready:
+            if time.monotonic() - pulled > IDLE_PULL_SECONDS:
+                end.pull(crail, held)
+                pulled = time.monotonic()
+            time.sleep(IDLE_SECONDS)
+            continue
+        # one BC sample of the mixture (own modules live, the others as last pulled) per batch, Eq. 5 and 16
+        transitions, sequences = crail.add_bc_targets(
+            [batches.get("transitions"), batches.get("sequences")], ["transitions", "sequences"])
+        published = False
+        for module in ready:
+            out = crail.update_module(module.name, transitions if module.data == "transitions" else sequences)
+            for k, v in out.items():
+                if v.numel() == 1:
+                    terms[module.name].setdefault(k, []).append(v.item())
+            if module.num_updates % sync_every == 0:
+                end.publish(module)
+                end.report(("logs", module.name, module.num_updates, {k: sum(v) / len(v) for k, v in terms[module.name].items()}))
+                terms[module.name] = {}
+                published = True
+        if published:
+            end.pull(crail, held)
+            pulled = time.monotonic()
+    for module in own:
+        end.publish(module)
+    end.report(("final", index, _states(own)))
+
+
+def _states(modules: Sequence[LearningModule]) -> bytes:
+    buf = io.BytesIO()
+    torch.save({m.name: m.state_dict() for m in modules}, buf)
+    return buf.getvalue()
+
+
+def _unpack(blob: bytes) -> dict[str, dict]:
+    return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
+
+
+# ----------------------------------------------------------------------------- the main process's side
+class AsyncLearners:
+    """Trains the modules of ``crail`` in workers, each group on its own clock; ``crail`` acts with their
+    latest published parameters.
+
+    Until :meth:`start`, nothing runs and :meth:`extend` stores into ``transitions``. Then
+    per collected batch: :meth:`extend` (store it), :meth:`allow` (raise the update ceiling),
+    :meth:`pull` (act with the latest published parameters from now on). :meth:`close`
+    stops the workers and loads their final states into ``crail``.
+
+    Args:
+        crail (CRAIL): the learner; its mixture is the behaviour policy of the main process.
+        transitions, sequences: the two views of the replay storage (``make_replay_buffers``).
+
+    Keyword Args:
+        groups: which modules share a worker (:func:`resolve_groups`). Defaults to ``"approximator"``.
+        sync_every (int): a learner publishes a module every this many updates of it. Defaults to 50.
+        backend (str): ``"processes"`` (worker processes on this machine) or ``"ray"`` (Ray tasks
+            of one CPU each; ``ray.init`` first). Defaults to ``"processes"``.
+        make_replay (callable): with ``backend="ray"``, builds the replay host's views like
+            ``transitions`` and ``sequences``.
+        threads (int): torch threads of each worker. Defaults to 1.
+        seed (int): seeds the workers (worker ``i``: ``seed + i``). Defaults to 0.
+        timeout (float): seconds to wait for the workers to start or to answer. Defaults to 600.
+    """
+
+    def __init__(
+        self, crail: CRAIL, transitions: TensorDictReplayBuffer, sequences: TensorDictReplayBuffer, *,
+        groups: str | Sequence[Sequence[str]] = "approximator", sync_every: int = 50, backend: str = "processes",
+        make_replay: Callable[[], Buffers] | None = None, threads: int = 1, seed: int = 0, timeout: float = 600.0,
+    ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"Unknown backend {backend!r}; valid backends: {list(BACKENDS)}.")
+        if backend == "ray" and make_replay is None:
+            raise ValueError("backend='ray' needs make_replay, which builds the replay host's views.")
+        if isinstance(sync_every, bool) or not isinstance(sync_every, int) or sync_every < 1:
+            raise ValueError(f"sync_every must be a positive integer, got {sync_every!r}.")
+        self.crail, self.transitions, self.sequences = crail, transitions, sequences
+        self.groups = resolve_groups({n: approximator(m) for n, m in crail.modules.items()}, groups)
+        self.sync_every, self.backend, self.make_replay = sync_every, backend, make_replay
+        self.threads, self.seed, self.timeout = threads, seed, timeout
+        self.versions = {n: m.num_updates for n, m in crail.modules.items()}  # the versions the mixture acts with
+        self.transport: SharedMemoryTransport | RayTransport | None = None
+        self.control = Control(0.0, False, False, 0)
+        self._logs: dict[str, list[dict[str, float]]] = {}
+        self._answers: dict[tuple[str, int], dict[str, bytes]] = {}
+
+    @property
+    def started(self) -> bool:
+        return self.transport is not None
+
+    def start(self, allowance: float = 0.0) -> None:
+        """Starts one worker per group from ``crail``'s current state; returns once every one is ready."""
+        if self.transport is not None:
+            raise RuntimeError("the learners have started already.")
+        if self.backend == "processes":
+            self.transport = SharedMemoryTransport(self.crail, self.transitions, self.sequences)
+        else:
+            assert self.make_replay is not None
+            self.transport = RayTransport(self.crail, self.transitions, self.make_replay)
+        self.allow(allowance)
+        buf = io.BytesIO()
+        torch.save(self.crail, buf)
+        blob = buf.getvalue()
+        for i, group in enumerate(self.groups):
+            self.transport.start_worker(run_learner, (i, blob, group, self.transport.learner_end(), self.sync_every,
+                                                      self.seed + i, self.threads))
+        self._wait("ready")
+
+    def extend(self, data: TensorDictBase) -> None:
+        """Stores a batch where the learners sample it."""
+        if self.transport is None:
+            self.transitions.extend(data)
+        else:
+            self.transport.extend(data)
+
+    def allow(self, allowance: float) -> None:
+        """Each module may make updates until it has made ``floor(allowance)`` (the synchronous loop's count)."""
+        self._set(self.control._replace(allowance=float(allowance)))
+
+    def pause(self) -> None:
+        """No update starts until :meth:`resume` (an update under way finishes)."""
+        self._set(self.control._replace(paused=True))
+
+    def resume(self) -> None:
+        self._set(self.control._replace(paused=False))
+
+    def pull(self) -> dict[str, dict[str, float]]:
+        """Loads the latest published state of every module into ``crail``; returns, per module published
+        since the last pull, the mean of each scalar loss term over its updates since then."""
+        self._drain()
+        if self.transport is not None:
+            self.transport.pull(self.crail, self.versions)
+        logs, self._logs = self._logs, {}
+        return {n: {k: sum(r[k] for r in rows) / len(rows) for k in rows[-1]} for n, rows in logs.items()}
+
+    def acting_versions(self, batch_size: torch.Size | Sequence[int], acted: bool = True) -> torch.Tensor:
+        """:data:`VERSION_KEY` for a batch: the versions the mixture acts with, ``[*batch_size, M]`` (``-1``
+        where the mixture did not act, e.g. random warm-up frames)."""
+        versions = torch.tensor(list(self.versions.values()) if acted else [-1] * len(self.versions), dtype=torch.long)
+        return versions.expand(*batch_size, len(self.versions)).clone()
+
+    def state_dict(self) -> dict:
+        """The learner's state as :meth:`CRAIL.state_dict`, with every module's live state (parameters,
+        optimiser, update count) from its worker."""
+        state = self.crail.state_dict()
+        if self.transport is not None:
+            self._set(self.control._replace(request=self.control.request + 1))
+            answers = self._wait(("state", self.control.request))
+            state["modules"] = {n: s for blob in answers.values() for n, s in _unpack(blob).items()}
+        return state
+
+    def close(self) -> None:
+        """Stops the workers and loads their final states (every module's parameters, optimiser and update
+        count) into ``crail``."""
+        if self.transport is None:
+            return
+        self._set(self.control._replace(stop=True))
+        try:
+            answers = self._wait("final")
+        finally:
+            self.transport.close(self.timeout)
+            self.transport = None
+        for blob in answers.values():
+            for name, state in _unpack(blob).items():
+                self.crail.modules[name].load_state_dict(state)
+                self.versions[name] = self.crail.modules[name].num_updates
+
+    def terminate(self) -> None:
+        """Ends the workers at once (after an error in the main process)."""
+        if self.transport is not None:
+            self._set(self.control._replace(stop=True))
+            self.transport.close(0.0)
+            self.transport = None
+
+    # ------------------------------------------------------------------ internals
+    def _set(self, control: Control) -> None:
+        self.control = control
+        if self.transport is not None:
+            self.transport.set_control(control)
+
+    def _drain(self) -> None:
+        """Sorts the workers' reports; raises :class:`LearnerError` for a failed worker."""
+        assert self.transport is not None or not self._answers
+        if self.transport is None:
+            return
+        failed = self.transport.failed_workers()
+        reports: list[Report] = self.transport.take_reports()  # after: a failed worker's error report is in
+        for item in reports:
+            kind = item[0]
+            if kind == "error":
+                raise LearnerError(f"the learner of modules {self.groups[item[1]]} failed:\n{item[2]}")
+            if kind == "logs":
+                self._logs.setdefault(item[1], []).append(item[3])
+            elif kind == "ready":
+                self._answers.setdefault(("ready", 0), {})[str(item[1])] = b""
+            elif kind == "state":
+                self._answers.setdefault(("state", item[2]), {})[str(item[1])] = item[3]
+            elif kind == "final":
+                self._answers.setdefault(("final", 0), {})[str(item[1])] = item[2]
+        if failed:
+            i, how = next(iter(failed.items()))
+            raise LearnerError(f"the learner of modules {self.groups[i]} stopped: {how}.")
+
+    def _wait(self, what: str | tuple[str, int]) -> dict[str, bytes]:
+        """Every worker's answer ``what`` (``"ready"``, ``"final"`` or ``("state", request)``), by worker."""
+        key = (what, 0) if isinstance(what, str) else what
+        deadline = time.monotonic() + self.timeout
+        while len(self._answers.get(key, {})) < len(self.groups):
+            self._drain()
+            if time.monotonic() > deadline:
+                missing = [self.groups[i] for i in range(len(self.groups)) if str(i) not in self._answers.get(key, {})]
+                raise LearnerError(f"the learners of modules {missing} did not answer {key[0]!r} within {self.timeout} s.")
+            time.sleep(0.005)
+        return self._answers.pop(key)
