@@ -16,6 +16,7 @@ the run folder's checkpoint, with every CSV log row written exactly once
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import importlib.util
@@ -35,7 +36,7 @@ import tqdm  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from hydra.experimental.callback import Callback  # noqa: E402
 from hydra.types import RunMode  # noqa: E402
-from omegaconf import DictConfig, OmegaConf, open_dict, read_write  # noqa: E402
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict, read_write  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.envs import ParallelEnv, SerialEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
@@ -43,6 +44,7 @@ from torchrl.record.loggers import CSVLogger, get_logger  # noqa: E402
 
 from crail_torchrl.envs import make_env, resolve_task, scale_body_mass  # noqa: E402
 from crail_torchrl.learner import SEQUENCE_SAMPLERS, CRAIL, make_replay_buffers, parse_module, sample_sequences  # noqa: E402
+from crail_torchrl.learner.async_learners import BACKENDS, VERSION_KEY, AsyncLearners, resolve_groups  # noqa: E402
 from crail_torchrl.learner.checkpoint import (  # noqa: E402
     CheckpointError, buffer_state, checkpoint_info, find_checkpoint, load_buffer_state, load_checkpoint_files,
     recover_checkpoint,
@@ -61,9 +63,12 @@ CHECKPOINT = "checkpoint"
 CONFIG_DIR = Path(__file__).resolve().with_name("config")
 # keys that may differ when a run is resumed (a prefix ending in "." covers its group); any other
 # difference is refused. hydra.* (launcher, sweeper, output folders) is not part of the run's config.
-RESUMABLE_KEYS = ("collector.total_frames", "eval.", "logger.", "checkpoint.", "threads", "compile", "device", "run_dir")
+RESUMABLE_KEYS = ("collector.total_frames", "collector.max_seconds", "eval.", "logger.", "checkpoint.", "threads", "compile",
+                  "device", "run_dir", "learner.backend", "learner.groups", "learner.ray_init.")
 # experiment keys that follow an agent.* default unless the experiment fixes them (clis: bc_coef = 0)
 EXPERIMENT_OWNED = ("bc_coef", "weighting", "value_loss")
+# learner.mode: sync, every module updated in the training loop; async, in workers on their own clocks (docs/scale.md)
+LEARNER_MODES = ("sync", "async")
 
 
 # ----------------------------------------------------------------------------- set-up
@@ -138,6 +143,42 @@ def validate(cfg: DictConfig) -> None:
             )
         if mass_change_frame(cfg) is not None:
             raise ValueError(f"mass_change needs collector.num_envs=1 (it scales the mass of one env), got {num_envs}.")
+    seconds = cfg.collector.get("max_seconds")
+    if seconds is not None and (isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not seconds > 0):
+        raise ValueError(f"collector.max_seconds must be null (no time budget) or a number > 0, got {seconds!r}.")
+    validate_learner(cfg, device)
+
+
+def validate_learner(cfg: DictConfig, device: torch.device) -> None:
+    """The ``learner.*`` keys: the mode, the backend, the publishing period and the grouping of the modules."""
+    learner = cfg.learner
+    if learner.mode not in LEARNER_MODES:
+        raise ValueError(f"Unknown learner.mode {learner.mode!r}; valid modes: {list(LEARNER_MODES)}.")
+    if learner.backend not in BACKENDS:
+        raise ValueError(f"Unknown learner.backend {learner.backend!r}; valid backends: {list(BACKENDS)}.")
+    if isinstance(learner.sync_every, bool) or not isinstance(learner.sync_every, int) or learner.sync_every < 1:
+        raise ValueError(f"learner.sync_every must be a positive integer, got {learner.sync_every!r}.")
+    resolve_groups(module_approximators(cfg), learner_groups(cfg), key="learner.groups")
+    if learner.mode == "async" and device.type != "cpu":
+        raise ValueError(f"learner.mode=async runs on device=cpu only, got device={cfg.device!r}; use device=cpu.")
+    if learner.mode == "async" and learner.backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise ValueError("learner.backend=ray needs ray, which is not installed: pip install -e '.[ray]', or use "
+                         "learner.backend=processes.")
+
+
+def module_approximators(cfg: DictConfig) -> dict[str, str]:
+    """Module name -> approximator, in mixture order (as ``CRAIL.build`` names them; fixed controllers: ``fixed``)."""
+    out = {}
+    for description in cfg.experiment.modules:
+        algorithm, preset = parse_module(description)
+        out[f"{algorithm}_{preset.lower()}"] = preset.lower()
+    return out | {name: "fixed" for name in cfg.experiment.fixed}
+
+
+def learner_groups(cfg: DictConfig):
+    """``learner.groups`` as plain Python (a grouping's name, or lists of module names)."""
+    groups = cfg.learner.groups
+    return OmegaConf.to_container(groups) if isinstance(groups, ListConfig) else groups
 
 
 def check_experiment_overrides(cfg: DictConfig) -> None:
@@ -344,11 +385,64 @@ def build(cfg: DictConfig):
         env.append_transform(primer)
         eval_env.append_transform(primer.clone())
     env = make_collect_env(cfg, env, steps, primer)
-    transitions, sequences = make_replay_buffers(
-        cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len, sequence_sampler=agent.sequence_sampler,
-        device=cfg.device,
-    )
+    transitions, sequences = replay_factory(cfg)()
     return env, eval_env, crail, transitions, sequences
+
+
+def replay_factory(cfg: DictConfig) -> functools.partial:
+    """Builds the two views of the replay storage (``make_replay_buffers``): the run's, and a Ray replay host's."""
+    agent = cfg.agent
+    return functools.partial(
+        make_replay_buffers, cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len,
+        sequence_sampler=agent.sequence_sampler, device=cfg.device,
+    )
+
+
+def make_learners(cfg: DictConfig, crail: CRAIL, transitions, sequences, frames: int) -> AsyncLearners:
+    """``learner.mode=async``: the module learners on ``learner.backend`` (started when updates begin).
+    With ``learner.backend=ray``: on the Ray instance this process is connected to, else on a new one
+    started with the non-null ``learner.ray_init`` arguments."""
+    make_replay = None
+    if cfg.learner.backend == "ray":
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(**{k: v for k, v in OmegaConf.to_container(cfg.learner.ray_init, resolve=True).items() if v is not None})
+        make_replay = replay_factory(cfg)
+    # a resumed run seeds its workers afresh: their replay samples do not repeat the first start's
+    return AsyncLearners(crail, transitions, sequences, groups=learner_groups(cfg), sync_every=cfg.learner.sync_every,
+                         backend=cfg.learner.backend, make_replay=make_replay, threads=cfg.threads,
+                         seed=cfg.seed * 1_000_003 + frames)
+
+
+@contextlib.contextmanager
+def terminated_on_error(learners: AsyncLearners | None):
+    """Ends the learners' workers if the training loop raises."""
+    try:
+        yield
+    except BaseException:
+        if learners is not None:
+            learners.terminate()
+        raise
+
+
+@contextlib.contextmanager
+def learners_paused(learners: AsyncLearners | None):
+    """No learner update starts inside (evaluations and checkpoints are not training time)."""
+    if learners is None:
+        yield
+        return
+    learners.pause()
+    try:
+        yield
+    finally:
+        learners.resume()
+
+
+def out_of_time(cfg: DictConfig, counters: dict) -> bool:
+    """Whether the run has trained ``collector.max_seconds`` (collection and updates, over all its starts)."""
+    budget = cfg.collector.get("max_seconds")
+    return budget is not None and counters.get("seconds", 0.0) >= budget
 
 
 def make_collect_env(cfg: DictConfig, env, max_episode_steps, primer=None):
@@ -472,9 +566,12 @@ def make_eval_videos(cfg: DictConfig, env, run_dir: Path, logger: RunLogger, mod
 
 
 # ----------------------------------------------------------------------------- checkpoints
-def save_checkpoint(run_dir: Path, crail: CRAIL, transitions, counters: dict, latest_eval: dict | None = None) -> dict:
-    """Writes ``checkpoint/`` atomically (crail_torchrl.learner.checkpoint); returns the bytes of each file."""
-    state = {"learner": crail.state_dict(), "counters": counters, "rng": torch.get_rng_state(),
+def save_checkpoint(run_dir: Path, crail: CRAIL, transitions, counters: dict, latest_eval: dict | None = None,
+                    learners: AsyncLearners | None = None) -> dict:
+    """Writes ``checkpoint/`` atomically (crail_torchrl.learner.checkpoint); returns the bytes of each file.
+    With asynchronous ``learners``, the modules' states are their workers' live ones."""
+    learner = crail.state_dict() if learners is None else learners.state_dict()
+    state = {"learner": learner, "counters": counters, "rng": torch.get_rng_state(),
              "latest_eval": dict(latest_eval or {})}
     return save_checkpoint_folder(run_dir / CHECKPOINT, {"state.pt": state, "buffer.pt": buffer_state(transitions)},
                                   info={"frames": counters["frames"], "stored": len(transitions)})
@@ -641,74 +738,104 @@ def run(cfg: DictConfig) -> dict:
                                   env_device="cpu", policy_device=cfg.device, storing_device=cfg.device,
                                   trust_policy=isinstance(policy, UniformRandomPolicy))  # no parameters to place
             top = offset
-            for data in collector:
-                ids = data["collector", "traj_ids"] + offset
-                data.set(("collector", "traj_ids"), ids)
-                top = max(top, int(ids.max()) + 1)
-                yield data
-            collector.shutdown()
+            try:
+                for data in collector:
+                    ids = data["collector", "traj_ids"] + offset
+                    data.set(("collector", "traj_ids"), ids)
+                    top = max(top, int(ids.max()) + 1)
+                    yield data
+            finally:  # also when the training loop stops first (collector.max_seconds)
+                collector.shutdown()
             offset = top
 
     spec = env.full_action_spec["action"]
     fit_rbf = crail.has_rbf and cfg.agent.rbf_fit_frames > 0
     learning_starts = max(cfg.collector.init_random_frames, cfg.agent.rbf_fit_frames if fit_rbf else 0)
-    if remaining > 0:
+    learners = make_learners(cfg, crail, transitions, sequences, counters["frames"]) if cfg.learner.mode == "async" else None
+    if remaining > 0 and not out_of_time(cfg, counters):
+        # learner.mode=async: update_budget is the cumulative ceiling of every module's update count
         update_budget = counters.get("update_budget", 0.0)
         t_last = time.perf_counter()
-        for data in batches():
-            frames = data.numel()
-            transitions.extend(data.reshape(-1))
-            counters["frames"] += frames
-            if change_at is not None and not counters["mass_changed"] and counters["frames"] >= change_at:
-                apply_mass_change()
-                logger.log_scalar("train/mass_scale", cfg.mass_change.scale, step=counters["frames"])
-            # updates start after the random warm-up (as torchrl's recipes) and, with RBF modules, once
-            # their bases are placed over the range observed so far
-            if counters["frames"] >= learning_starts:
-                if fit_rbf and not counters.get("rbf_fitted"):
-                    crail.fit_rbf_inputs(transitions.storage[: len(transitions)])
-                    counters["rbf_fitted"] = True
-                # gradient updates: updates_per_frame per collected step, every module each time (Alg. 1 l.8-10)
-                update_budget += frames * cfg.collector.updates_per_frame
-            logs: dict[str, list[float]] = {}
-            while update_budget >= 1:
-                update_budget -= 1
-                seq = sample_sequences(sequences) if crail.needs("sequences") else None
-                out = crail.update(transitions.sample() if crail.needs("transitions") else None, seq)
-                counters["updates"] += 1
-                for name, terms in out.items():
-                    for k, v in terms.items():
-                        if v.numel() == 1:
-                            logs.setdefault(f"loss/{name}/{k}", []).append(v.item())
-            counters["update_budget"] = update_budget
-            step = counters["frames"]
-            for k, v in logs.items():
-                logger.log_scalar(k, sum(v) / len(v), step=step)
-            weights = data.get("mixture_weights", None)  # none during the random warm-up
-            weights = None if weights is None else weights.reshape(-1, len(modules)).mean(0)
-            for name, w in zip(modules, [] if weights is None else weights.tolist()):
-                logger.log_scalar(f"weights/{name}", w, step=step)
-            done = data["next", "done"].reshape(-1)
-            for ret in data["next", "episode_reward"].reshape(-1)[done].tolist():
-                logger.log_scalar("train/episode_return", ret, step=step)
-            now = time.perf_counter()  # collection, buffer and updates of this batch
-            fps, t_last = frames / (now - t_last), now
-            logger.log_scalar("train/fps", fps, step=step)
-            if step >= counters["next_eval"] and cfg.eval.episodes > 0:
-                latest_eval = evaluate_all(crail, eval_env, cfg, videos, step)
-                for name, ret in latest_eval.items():
-                    logger.log_scalar(f"eval/{name}/return", ret, step=step)
-                # evaluations at multiples of eval.every_frames (and at the first batch)
-                counters["next_eval"] = (step // cfg.eval.every_frames + 1) * cfg.eval.every_frames
-                counters["last_eval"] = step
-                t_last = time.perf_counter()  # evaluation time is not training time
-            if step >= counters["next_checkpoint"]:
-                counters["next_checkpoint"] = step + cfg.checkpoint.every_frames
-                save_checkpoint(run_dir, crail, transitions, counters, latest_eval)
-                t_last = time.perf_counter()
-            bar.update(frames)
-            bar.set_postfix_str(_postfix(fps, latest_eval, modules, weights))
+        with contextlib.closing(batches()) as stream, terminated_on_error(learners):
+            for data in stream:
+                frames = data.numel()
+                if learners is None:
+                    transitions.extend(data.reshape(-1))
+                else:  # the versions of the modules that acted (-1: warm-up frames), stored with the frames
+                    data.set(VERSION_KEY, learners.acting_versions(data.batch_size, acted=crail.mixture.weights_key in data.keys()))
+                    learners.extend(data.reshape(-1))
+                counters["frames"] += frames
+                if change_at is not None and not counters["mass_changed"] and counters["frames"] >= change_at:
+                    apply_mass_change()
+                    logger.log_scalar("train/mass_scale", cfg.mass_change.scale, step=counters["frames"])
+                # updates start after the random warm-up (as torchrl's recipes) and, with RBF modules, once
+                # their bases are placed over the range observed so far
+                if counters["frames"] >= learning_starts:
+                    if fit_rbf and not counters.get("rbf_fitted"):
+                        crail.fit_rbf_inputs(transitions.storage[: len(transitions)])
+                        counters["rbf_fitted"] = True
+                    # gradient updates: updates_per_frame per collected step, every module each time (Alg. 1 l.8-10)
+                    update_budget += frames * cfg.collector.updates_per_frame
+                logs: dict[str, list[float]] = {}
+                while learners is None and update_budget >= 1:
+                    update_budget -= 1
+                    seq = sample_sequences(sequences) if crail.needs("sequences") else None
+                    out = crail.update(transitions.sample() if crail.needs("transitions") else None, seq)
+                    counters["updates"] += 1
+                    for name, terms in out.items():
+                        for k, v in terms.items():
+                            if v.numel() == 1:
+                                logs.setdefault(f"loss/{name}/{k}", []).append(v.item())
+                if learners is not None:  # the learners train on their own clocks, each module to at most update_budget
+                    # updates; they start once updates may begin and the storage holds every key the mixture writes
+                    if not learners.started and counters["frames"] >= learning_starts and crail.mixture.weights_key in data.keys():
+                        learners.start(update_budget)
+                    learners.allow(update_budget)
+                    for name, terms in learners.pull().items():  # the next batch acts with the latest published parameters
+                        for k, v in terms.items():
+                            logs.setdefault(f"loss/{name}/{k}", []).append(v)
+                    counters["updates"] = math.floor(update_budget)
+                counters["update_budget"] = update_budget
+                step = counters["frames"]
+                if learners is not None:
+                    for name, version in learners.versions.items():
+                        logger.log_scalar(f"learner/{name}/version", version, step=step)
+                for k, v in logs.items():
+                    logger.log_scalar(k, sum(v) / len(v), step=step)
+                weights = data.get("mixture_weights", None)  # none during the random warm-up
+                weights = None if weights is None else weights.reshape(-1, len(modules)).mean(0)
+                for name, w in zip(modules, [] if weights is None else weights.tolist()):
+                    logger.log_scalar(f"weights/{name}", w, step=step)
+                done = data["next", "done"].reshape(-1)
+                for ret in data["next", "episode_reward"].reshape(-1)[done].tolist():
+                    logger.log_scalar("train/episode_return", ret, step=step)
+                now = time.perf_counter()  # collection, buffer and updates of this batch
+                if cfg.collector.get("max_seconds") is not None:
+                    counters["seconds"] = counters.get("seconds", 0.0) + (now - t_last)
+                    logger.log_scalar("train/seconds", counters["seconds"], step=step)
+                fps, t_last = frames / (now - t_last), now
+                logger.log_scalar("train/fps", fps, step=step)
+                if step >= counters["next_eval"] and cfg.eval.episodes > 0:
+                    with learners_paused(learners):
+                        latest_eval = evaluate_all(crail, eval_env, cfg, videos, step)
+                    for name, ret in latest_eval.items():
+                        logger.log_scalar(f"eval/{name}/return", ret, step=step)
+                    # evaluations at multiples of eval.every_frames (and at the first batch)
+                    counters["next_eval"] = (step // cfg.eval.every_frames + 1) * cfg.eval.every_frames
+                    counters["last_eval"] = step
+                    t_last = time.perf_counter()  # evaluation time is not training time
+                if step >= counters["next_checkpoint"]:
+                    counters["next_checkpoint"] = step + cfg.checkpoint.every_frames
+                    with learners_paused(learners):
+                        save_checkpoint(run_dir, crail, transitions, counters, latest_eval, learners)
+                    t_last = time.perf_counter()
+                bar.update(frames)
+                bar.set_postfix_str(_postfix(fps, latest_eval, modules, weights))
+                if out_of_time(cfg, counters):  # collector.max_seconds: the final evaluation and checkpoint follow
+                    break
     bar.close()
+    if learners is not None:
+        learners.close()  # the workers' final states (parameters, optimisers, update counts) into crail
     # the final evaluation, once: a rerun of a finished run finds it done in the checkpoint's counters
     if cfg.eval.episodes > 0 and counters.get("last_eval") != counters["frames"]:
         latest_eval = evaluate_all(crail, eval_env, cfg, videos, counters["frames"])

@@ -63,6 +63,23 @@ collector:
   updates_per_frame: 1.0     # gradient updates of every module per collected step (Alg. 1: one per step)
   init_random_frames: 0      # uniform random actions first, and no updates until then (torchrl's
                              # init_random_frames); stored with their true density 2^-d
+  max_seconds: null          # wall-clock budget of training (collection and updates; evaluations and checkpoints
+                             # do not count), over all of a run's starts: it stops after the first batch past it;
+                             # null: total_frames only. For runs of equal time (bench/async_vs_sync.py)
+
+learner:
+  mode: sync                 # sync: every module updated in the training loop, one after the other (Alg. 1) |
+                             # async: each group of modules trains in a worker on its own clock (docs/scale.md)
+  backend: processes         # async workers: processes (this machine, torch.multiprocessing) | ray (Ray tasks)
+  groups: approximator       # modules that share a worker: module (one each) | approximator (one per approximator,
+                             # the fixed controllers together) | all (one worker) | a list of lists of module names
+  sync_every: 50             # a worker publishes a module's parameters every this many of its updates (its version:
+                             # its update count); the collector pulls the latest published before every batch
+  ray_init:                  # backend=ray, no Ray instance connected yet: ray.init's arguments (null ones left out);
+    address: local           # a new instance on this machine, loopback only, no dashboard. A cluster: address=auto,
+    num_cpus: null           # include_dashboard=null, _node_ip_address=null
+    include_dashboard: false
+    _node_ip_address: 127.0.0.1
 
 buffer:
   capacity: 1000000          # replay size D

@@ -1,0 +1,254 @@
+"""Asynchronous module learners on a real HalfCheetah-v5, torchrl collector and replay storage: worker
+processes that update every module, publish versions and record the version that acted, checkpoint and
+resume; the same on a local Ray instance (loopback only, no dashboard, no usage statistics); a time
+budget that survives resume; and the refusals of bad learner settings."""
+import importlib.util
+import ipaddress
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType
+
+from crail_torchrl.envs import make_env
+from crail_torchrl.learner import CRAIL, make_replay_buffers
+from crail_torchrl.learner.async_learners import VERSION_KEY, AsyncLearners, LearnerError
+from crail_torchrl.learner.checkpoint import load_checkpoint_files
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("crail_train_async", ROOT / "recipes" / "train.py")
+train = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(train)
+
+MODULES = ["sac_rbf", "dpg_rbf", "reinforce_rbf"]
+TINY = [
+    "experiment=crail", "experiment.modules=[sac-rbf,dpg-rbf,reinforce-rbf]",
+    "collector.frames_per_batch=20", "collector.updates_per_frame=1", "agent.rbf_fit_frames=20",
+    "buffer.batch_size=16", "buffer.capacity=1000", "agent.seq_len=10", "agent.num_sequences=2",
+    "eval.every_frames=100", "eval.episodes=1", "eval.max_episode_steps=10", "checkpoint.every_frames=100",
+    "logger.progress=false",
+]
+ASYNC = ["learner.mode=async", "learner.sync_every=2", "learner.groups=[[sac_rbf,dpg_rbf],[reinforce_rbf]]"]
+
+
+def config(run_dir, *overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        return compose("config", overrides=[f"run_dir={run_dir}", *TINY, *overrides])
+
+
+def checkpoint(run_dir):
+    files = load_checkpoint_files(Path(run_dir) / "checkpoint", ("state.pt", "buffer.pt"))
+    return files["state.pt"], files["buffer.pt"]["data"]
+
+
+def steps(run_dir, name):
+    return [int(line.split(",")[0]) for line in (Path(run_dir) / "logs" / "scalars" / f"{name}.csv").read_text().splitlines()]
+
+
+def check_learner_state(state):
+    """Every module was updated, and its optimiser state is the one of its updates (Adam's step count)."""
+    for name in MODULES:
+        module = state["learner"]["modules"][name]
+        assert module["num_updates"] > 0, name
+        assert {s["step"].item() for s in module["optimizer"]["state"].values()} == {module["num_updates"]}, name
+
+
+def check_versions(versions, state):
+    """Versions per frame: one per module, never decreasing over the frames, at most what the modules reached."""
+    assert versions.shape[-1] == len(MODULES) and (versions >= 0).all()
+    assert (versions.diff(dim=0) >= 0).all()
+    reached = torch.tensor([state["learner"]["modules"][n]["num_updates"] for n in MODULES])
+    assert (versions <= reached).all() and (versions[-1] > 0).all()
+
+
+# ----------------------------------------------------------------------------- the library
+def test_the_collector_acts_with_the_recorded_versions_and_a_failed_learner_is_named():
+    """The mixture's density of every collected action, recomputed from the parameters of the versions
+    stored with it, is the density stored when it acted: the recorded versions are the ones that acted."""
+    env = make_env("HalfCheetah-v5", "gymnasium", seed=0)
+    crail = CRAIL.build(["sac-rbf", "dpg-rbf", "reinforce-rbf"], 17, env.full_action_spec["action"], seq_len=10)
+    transitions, sequences = make_replay_buffers(1000, 16, 2, 10, sequence_sampler="window")
+    learners = AsyncLearners(crail, transitions, sequences, groups=[["sac_rbf", "dpg_rbf"], ["reinforce_rbf"]], sync_every=3)
+    collector = Collector(env, crail.mixture, frames_per_batch=20, total_frames=240, exploration_type=ExplorationType.RANDOM)
+    seen, budget = [], 0.0
+    for data in collector:
+        data.set(VERSION_KEY, learners.acting_versions(data.batch_size))
+        torch.testing.assert_close(crail.mixture.log_prob(data, data["action"]), data["action_log_prob"])
+        learners.extend(data)
+        budget += data.numel()
+        if not learners.started:
+            learners.start(budget)
+        learners.allow(budget)
+        learners.pull()
+        seen.append(data[VERSION_KEY][0])
+    collector.shutdown()
+    live = learners.state_dict()["modules"]  # the workers' states: at least the published versions
+    assert all(live[n]["num_updates"] >= v for n, v in learners.versions.items())
+    learners.close()
+    seen = torch.stack(seen)
+    assert (seen[-1] > 0).all() and (seen.diff(dim=0) >= 0).all()
+    assert all(v % 3 == 0 for v in seen.flatten().tolist())  # published every 3 updates
+    assert all(0 < m.num_updates <= budget for m in crail.modules.values())
+    assert learners.versions == {n: m.num_updates for n, m in crail.modules.items()}  # the final states, loaded
+    # a learner that fails is named, with its error, in the main process
+    with torch.no_grad():
+        crail.modules["sac_rbf"].loss.log_alpha.fill_(float("nan"))
+    failing = AsyncLearners(crail, transitions, sequences, groups="approximator", sync_every=3)
+    failing.start(budget + 5)
+    with pytest.raises(LearnerError, match=r"(?s)modules \['sac_rbf', 'dpg_rbf', 'reinforce_rbf'\] failed.*NonFiniteLossError"):
+        for _ in range(3000):
+            failing.pull()
+            time.sleep(0.01)
+    failing.terminate()
+
+
+# ----------------------------------------------------------------------------- the recipe
+class Interrupted(Exception):
+    pass
+
+
+def test_async_recipe_on_processes_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / "run"
+    evaluate_all = train.evaluate_all
+
+    def interrupted(crail, env, cfg, videos=None, step=0):  # the run dies after its checkpoint at frame 100
+        if step >= 200:
+            raise Interrupted
+        return evaluate_all(crail, env, cfg, videos, step)
+
+    monkeypatch.setattr(train, "evaluate_all", interrupted)
+    with pytest.raises(Interrupted):
+        train.run(config(run_dir, "collector.total_frames=300", *ASYNC))
+    monkeypatch.undo()
+    state, data = checkpoint(run_dir)
+    assert state["counters"]["frames"] == 100
+    check_learner_state(state)  # the workers' live states, gathered for the checkpoint
+    check_versions(data[VERSION_KEY][20:], state)
+    assert (data[VERSION_KEY][:20] == 0).all()  # the first batch acted before any update
+    at_100 = torch.tensor([state["learner"]["modules"][n]["num_updates"] for n in MODULES])
+
+    capsys.readouterr()
+    result = train.run(config(run_dir, "collector.total_frames=300", *ASYNC))  # the same command again
+    assert capsys.readouterr().out.startswith(f"resuming {run_dir} from frame 100")
+    assert result["frames"] == 300
+    state, data = checkpoint(run_dir)
+    check_learner_state(state)
+    check_versions(data[VERSION_KEY][20:], state)
+    assert (data[VERSION_KEY][100] == at_100).all()  # the first batch after the resume acted with the checkpoint's states
+    assert (torch.tensor([state["learner"]["modules"][n]["num_updates"] for n in MODULES]) > at_100).all()
+    for name in MODULES:
+        assert steps(run_dir, f"learner/{name}/version") == list(range(20, 301, 20))  # each step once
+        assert steps(run_dir, f"loss/{name}/loss_value")  # the learners' loss terms reach the logs
+    assert set(result["eval"]) == {*MODULES, "mixture", "mixture_stochastic"}
+
+
+def listening_addresses(root: int) -> set[str]:
+    """The local addresses of the TCP sockets that process ``root`` and its descendants listen on (Linux /proc)."""
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = int(fields[1])
+    family, todo = set(), [root]
+    while todo:
+        pid = todo.pop()
+        family.add(pid)
+        todo += [p for p, parent in parents.items() if parent == pid and p not in family]
+    inodes = set()
+    for pid in family:
+        for fd in Path(f"/proc/{pid}/fd").glob("*"):
+            try:
+                target = os.readlink(fd)
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    out = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A" and fields[9] in inodes:  # LISTEN, by the socket's inode
+                raw = bytes.fromhex(fields[1].split(":")[0])  # 32-bit words in little-endian order
+                address = ipaddress.ip_address(b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4)))
+                out.add(str(getattr(address, "ipv4_mapped", None) or address))
+    return out
+
+
+RAY_DRIVER = """
+import json, os, sys
+sys.path.insert(0, sys.argv[2])
+import ray
+from test_async_learners import ASYNC, config, listening_addresses, train
+ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", configure_logging=False)
+nodes = [n["NodeManagerAddress"] for n in ray.nodes()]
+result = train.run(config(sys.argv[1], "collector.total_frames=140", *ASYNC, "learner.backend=ray"))
+listening = sorted(listening_addresses(os.getpid()))
+ray.shutdown()
+print("RESULT " + json.dumps({"nodes": nodes, "listening": listening, "frames": result["frames"]}))
+"""
+
+
+def test_async_recipe_on_a_local_ray_instance(tmp_path):
+    pytest.importorskip("ray")
+    # A process of its own: Ray 2.61 reads RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER when it is imported (torchrl imports
+    # it). At 0, every Ray server of the local instance listens on 127.0.0.1 only; otherwise Ray replaces the
+    # node address 127.0.0.1 by the machine's own and listens on every interface.
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", OMP_NUM_THREADS="1")
+    out = subprocess.run([sys.executable, "-c", RAY_DRIVER, str(tmp_path), str(Path(__file__).parent)], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    result = json.loads(out.stdout.split("RESULT ")[-1])
+    assert result["nodes"] == ["127.0.0.1"] and result["frames"] == 140
+    assert result["listening"] and all(ipaddress.ip_address(a).is_loopback for a in result["listening"]), result
+    state, data = checkpoint(tmp_path)
+    check_learner_state(state)
+    check_versions(data[VERSION_KEY][20:], state)
+
+
+def test_a_time_budget_stops_the_run_and_holds_on_resume(tmp_path, capsys):
+    budget = ["collector.total_frames=100000", "eval.every_frames=100000", "checkpoint.every_frames=100000"]
+    result = train.run(config(tmp_path, *budget, "collector.max_seconds=1"))
+    state, _ = checkpoint(tmp_path)
+    assert 1 <= state["counters"]["seconds"] < 30 and result["frames"] == state["counters"]["frames"] < 100000
+    rows = {p: p.read_text() for p in (tmp_path / "logs" / "scalars").rglob("*.csv")}
+    capsys.readouterr()
+    again = train.run(config(tmp_path, *budget, "collector.max_seconds=1"))  # spent: nothing is trained or logged again
+    assert again["frames"] == result["frames"]
+    assert {p: p.read_text() for p in rows} == rows
+    longer = train.run(config(tmp_path, *budget, "collector.max_seconds=1.5"))  # a larger budget goes on
+    assert "  resumed with collector.max_seconds: 1 -> 1.5" in capsys.readouterr().out
+    assert longer["frames"] > result["frames"] and checkpoint(tmp_path)[0]["counters"]["seconds"] >= 1.5
+
+
+@pytest.mark.parametrize("override,message", [
+    ("learner.mode=asynch", "Unknown learner.mode 'asynch'; valid modes: ['sync', 'async']."),
+    ("learner.backend=threads", "Unknown learner.backend 'threads'; valid backends: ['processes', 'ray']."),
+    ("learner.sync_every=0", "learner.sync_every must be a positive integer, got 0."),
+    ("learner.groups=modules", "Unknown learner.groups 'modules'; valid: ['module', 'approximator', 'all'] or a list of lists"),
+    ("learner.groups=[[sac_rbf,dpg_rbf]]", "learner.groups=[['sac_rbf', 'dpg_rbf']] must be one of ['module', 'approximator', "
+     "'all'] or a list of non-empty lists that holds every module once; the modules are ['sac_rbf', 'dpg_rbf', "
+     "'reinforce_rbf'] (missing: ['reinforce_rbf'])."),
+    ("learner.groups=[[sac_rbf,dpg_rbf],[reinforce_nn]]", "(unknown: ['reinforce_nn']) (missing: ['reinforce_rbf'])."),
+    ("collector.max_seconds=-1", "collector.max_seconds must be null (no time budget) or a number > 0, got -1."),
+])
+def test_bad_learner_settings_name_the_key_the_value_and_the_choices(tmp_path, override, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        train.preflight(config(tmp_path / "run", override))
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_synchronous_default_and_the_resumable_placement_keys(tmp_path):
+    cfg = config(tmp_path)
+    assert cfg.learner.mode == "sync" and cfg.collector.max_seconds is None
+    assert all(train.resumable(k) for k in ("learner.backend", "learner.groups", "learner.ray_init.address", "collector.max_seconds"))
+    assert not any(train.resumable(k) for k in ("learner.mode", "learner.sync_every"))
