@@ -301,11 +301,12 @@ class AsyncLearners:
                 self.crail.modules[name].load_state_dict(state)
                 self.versions[name] = self.crail.modules[name].num_updates
 
-    def terminate(self) -> None:
-        """Ends the workers at once (after an error in the main process)."""
+    def terminate(self, grace: float = 10.0) -> None:
+        """Ends the workers after an error in the main process: those that have not stopped within ``grace``
+        seconds are killed."""
         if self.transport is not None:
             self._set(self.control._replace(stop=True))
-            self.transport.close(0.0)
+            self.transport.close(grace)
             self.transport = None
 
     # ------------------------------------------------------------------ internals

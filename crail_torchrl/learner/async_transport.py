@@ -352,9 +352,10 @@ class RayTransport(_RayEnd):
     def close(self, timeout: float) -> None:
         import ray
 
+        running: list[Any] = []
         if self.workers:
-            ray.wait(self.workers, num_returns=len(self.workers), timeout=timeout)
-        for ref in self.workers:
+            _, running = ray.wait(self.workers, num_returns=len(self.workers), timeout=timeout)
+        for ref in running:  # only these: cancelling a task that has returned can abort this process (Ray 2.61)
             ray.cancel(ref, force=True)
         ray.get(self.hub.close.remote())
         ray.kill(self.hub)
