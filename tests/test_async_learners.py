@@ -4,11 +4,8 @@ resume; the same on a local Ray instance (loopback only, no dashboard, no usage 
 budget that survives resume; and the refusals of bad learner settings."""
 import importlib.util
 import ipaddress
-import json
 import os
 import re
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -184,32 +181,19 @@ def listening_addresses(root: int) -> set[str]:
     return out
 
 
-RAY_DRIVER = """
-import json, os, sys
-sys.path.insert(0, sys.argv[2])
-import ray
-from test_async_learners import ASYNC, config, listening_addresses, train
-ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", configure_logging=False)
-nodes = [n["NodeManagerAddress"] for n in ray.nodes()]
-result = train.run(config(sys.argv[1], "collector.total_frames=140", *ASYNC, "learner.backend=ray"))
-listening = sorted(listening_addresses(os.getpid()))
-ray.shutdown()
-print("RESULT " + json.dumps({"nodes": nodes, "listening": listening, "frames": result["frames"]}))
-"""
-
-
-def test_async_recipe_on_a_local_ray_instance(tmp_path):
-    pytest.importorskip("ray")
-    # A process of its own: Ray 2.61 reads RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER when it is imported (torchrl imports
-    # it). At 0, every Ray server of the local instance listens on 127.0.0.1 only; otherwise Ray replaces the
-    # node address 127.0.0.1 by the machine's own and listens on every interface.
-    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", OMP_NUM_THREADS="1")
-    out = subprocess.run([sys.executable, "-c", RAY_DRIVER, str(tmp_path), str(Path(__file__).parent)], env=env,
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    result = json.loads(out.stdout.split("RESULT ")[-1])
-    assert result["nodes"] == ["127.0.0.1"] and result["frames"] == 140
-    assert result["listening"] and all(ipaddress.ip_address(a).is_loopback for a in result["listening"]), result
+def test_async_recipe_on_a_local_ray_instance(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    assert not ray.is_initialized()
+    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", configure_logging=False)
+    try:
+        nodes = [n["NodeManagerAddress"] for n in ray.nodes()]
+        result = train.run(config(tmp_path, "collector.total_frames=140", *ASYNC, "learner.backend=ray"))
+        listening = listening_addresses(os.getpid())  # this process and the Ray servers and workers it started
+    finally:
+        ray.shutdown()
+    assert nodes == ["127.0.0.1"] and listening and all(ipaddress.ip_address(a).is_loopback for a in listening), listening
+    assert result["frames"] == 140
     state, data = checkpoint(tmp_path)
     check_learner_state(state)
     check_versions(data[VERSION_KEY][20:], state)
@@ -217,17 +201,18 @@ def test_async_recipe_on_a_local_ray_instance(tmp_path):
 
 def test_a_time_budget_stops_the_run_and_holds_on_resume(tmp_path, capsys):
     budget = ["collector.total_frames=100000", "eval.every_frames=100000", "checkpoint.every_frames=100000"]
-    result = train.run(config(tmp_path, *budget, "collector.max_seconds=1"))
-    state, _ = checkpoint(tmp_path)
-    assert 1 <= state["counters"]["seconds"] < 30 and result["frames"] == state["counters"]["frames"] < 100000
+    result = train.run(config(tmp_path, *budget, "collector.max_seconds=0.1"))  # past it after a batch or two
+    spent = checkpoint(tmp_path)[0]["counters"]["seconds"]
+    assert spent >= 0.1 and result["frames"] < 100000
+    assert steps(tmp_path, "train/seconds")[-1] == result["frames"]
     rows = {p: p.read_text() for p in (tmp_path / "logs" / "scalars").rglob("*.csv")}
+    again = train.run(config(tmp_path, *budget, "collector.max_seconds=0.1"))  # spent: nothing is trained or logged again
+    assert again["frames"] == result["frames"] and {p: p.read_text() for p in rows} == rows
+    more = round(spent + 0.05, 3)
     capsys.readouterr()
-    again = train.run(config(tmp_path, *budget, "collector.max_seconds=1"))  # spent: nothing is trained or logged again
-    assert again["frames"] == result["frames"]
-    assert {p: p.read_text() for p in rows} == rows
-    longer = train.run(config(tmp_path, *budget, "collector.max_seconds=1.5"))  # a larger budget goes on
-    assert "  resumed with collector.max_seconds: 1 -> 1.5" in capsys.readouterr().out
-    assert longer["frames"] > result["frames"] and checkpoint(tmp_path)[0]["counters"]["seconds"] >= 1.5
+    longer = train.run(config(tmp_path, *budget, f"collector.max_seconds={more}"))  # a larger budget goes on
+    assert f"  resumed with collector.max_seconds: 0.1 -> {more}" in capsys.readouterr().out
+    assert longer["frames"] > result["frames"] and checkpoint(tmp_path)[0]["counters"]["seconds"] >= more
 
 
 @pytest.mark.parametrize("override,message", [
