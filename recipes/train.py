@@ -751,9 +751,10 @@ def run(cfg: DictConfig) -> dict:
     spec = env.full_action_spec["action"]
     fit_rbf = crail.has_rbf and cfg.agent.rbf_fit_frames > 0
     learning_starts = max(cfg.collector.init_random_frames, cfg.agent.rbf_fit_frames if fit_rbf else 0)
-    learners = make_learners(cfg, crail, transitions, sequences, counters["frames"]) if cfg.learner.mode == "async" else None
+    learners = None  # learner.mode=async: the workers' handle, made when there is something to train
     if remaining > 0 and not out_of_time(cfg, counters):
-        # learner.mode=async: update_budget is the cumulative ceiling of every module's update count
+        if cfg.learner.mode == "async":  # update_budget is then the cumulative ceiling of every module's update count
+            learners = make_learners(cfg, crail, transitions, sequences, counters["frames"])
         update_budget = counters.get("update_budget", 0.0)
         t_last = time.perf_counter()
         with contextlib.closing(batches()) as stream, terminated_on_error(learners):

@@ -125,7 +125,9 @@ def _train(index: int, blob: bytes, group: Sequence[str], end: LearnerEnd, sync_
     end.report(("ready", index))
     terms: dict[str, dict[str, list[float]]] = {m.name: {} for m in own}
     answered, pulled = 0, time.monotonic()
-    while end.parent_alive():
+    while True:
+        if not end.parent_alive():
+            return  # no one to report to (a large report could block on a full pipe)
         control = end.control()
         if control.request > answered:  # a checkpoint: the live states of this worker's modules
             answered = control.request
@@ -267,7 +269,14 @@ class AsyncLearners:
         if self.transport is not None:
             self.transport.pull(self.crail, self.versions)
         logs, self._logs = self._logs, {}
-        return {n: {k: sum(r[k] for r in rows) / len(rows) for k in rows[-1]} for n, rows in logs.items()}
+        out: dict[str, dict[str, float]] = {}
+        for name, rows in logs.items():
+            values: dict[str, list[float]] = {}
+            for row in rows:
+                for k, v in row.items():
+                    values.setdefault(k, []).append(v)
+            out[name] = {k: sum(v) / len(v) for k, v in values.items()}
+        return out
 
     def acting_versions(self, batch_size: torch.Size | Sequence[int], acted: bool = True) -> torch.Tensor:
         """:data:`VERSION_KEY` for a batch: the versions the mixture acts with, ``[*batch_size, M]`` (``-1``

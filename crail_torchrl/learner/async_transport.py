@@ -304,6 +304,7 @@ class RayTransport(_RayEnd):
         if not ray.is_initialized():
             raise RuntimeError("learners on Ray need a Ray instance: call ray.init(...) first.")
         self.transitions, self.num_cpus = transitions, num_cpus
+        self.cpus = ray.cluster_resources().get("CPU", 0.0)
         super().__init__(ray.remote(num_cpus=0)(_Hub).remote(
             make_replay, buffer_state(transitions), {n: _cpu_state(m) for n, m in crail.modules.items()},
             {n: m.num_updates for n, m in crail.modules.items()}))
@@ -333,6 +334,9 @@ class RayTransport(_RayEnd):
     def start_worker(self, target: Callable[..., None], args: Sequence[Any]) -> None:
         import ray
 
+        if (len(self.workers) + 1) * self.num_cpus > self.cpus:  # it would wait for a CPU for ever
+            raise ValueError(f"learner {len(self.workers) + 1} needs {self.num_cpus} CPU like the others, and the Ray "
+                             f"cluster has {self.cpus} CPUs in all: put the modules into fewer groups.")
         self.workers.append(ray.remote(num_cpus=self.num_cpus, max_retries=0)(target).remote(*args))
 
     def failed_workers(self) -> dict[int, str]:
