@@ -56,11 +56,17 @@ def batch(n: int) -> TensorDict:
 
 class Update:
     """One update of ``loss``: its summed ``loss_*`` terms (compiled whole with ``compile=True``),
-    backward, one fused Adam step (the same optimiser for every side)."""
+    backward, one fused Adam step (the same optimiser for every side), then ``updater.step()``
+    (a target-network updater such as ``SoftUpdate``) if one is given.
 
-    def __init__(self, loss, compile: bool = False):
+    On a CUDA device the optimiser is ``capturable``, so that the whole update can be
+    captured in a CUDA graph (``tensordict.nn.CudaGraphModule``)."""
+
+    def __init__(self, loss, compile: bool = False, updater=None):
         self.loss = loss
-        self.opt = torch.optim.Adam(loss.parameters(), lr=1e-4, fused=True)
+        cuda = next(loss.parameters()).device.type == "cuda"
+        self.opt = torch.optim.Adam(loss.parameters(), lr=1e-4, fused=True, capturable=cuda)
+        self.updater = updater
         self.total = compile_per_instance(self._total) if compile else self._total
 
     def _total(self, data):
@@ -72,12 +78,22 @@ class Update:
         self.opt.zero_grad(set_to_none=True)
         total.backward()
         self.opt.step()
+        if self.updater is not None:
+            self.updater.step()
 
 
 make_update = Update
 
 
+def synchronize(device: torch.device | str) -> None:
+    """Waits for the work queued on ``device`` (a CUDA device; nothing to wait for on the CPU)."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def time_pair(fns: dict, data, reps: int, warmup: int = 5) -> dict:
+    """Median ms of each ``fn(batch)`` over ``reps`` interleaved calls, each on a fresh copy of ``data``
+    (on a CUDA device, the time until the device has finished)."""
     for fn in fns.values():
         for _ in range(warmup):
             fn(data.clone())
@@ -85,24 +101,39 @@ def time_pair(fns: dict, data, reps: int, warmup: int = 5) -> dict:
     for _ in range(reps):
         for k, fn in fns.items():  # interleaved
             d = data.clone()
+            synchronize(data.device)
             t0 = time.perf_counter()
             fn(d)
+            synchronize(data.device)
             times[k].append(time.perf_counter() - t0)
     return {k: statistics.median(v) * 1e3 for k, v in times.items()}
 
 
-def matmul_peak_gflops(reps: int = 200) -> dict[str, float]:
-    """Median float32 matmul throughput at the shapes of a (400, 300) layer, batch 256, and at 1024^3."""
+MATMUL_SHAPES = {"256x400x300": (256, 400, 300), "1024x1024x1024": (1024, 1024, 1024)}
+
+
+def matmul_peak_gflops(reps: int = 200, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
+                       shapes: dict[str, tuple[int, int, int]] | None = None, per_timing: int | None = None) -> dict[str, float]:
+    """Median matmul throughput, by default in float32 at the shapes of a (400, 300) layer, batch 256, and at 1024^3.
+
+    Each timing covers ``per_timing`` products back to back (default: 1 on the CPU, 50 on a CUDA
+    device, timed until the device has finished them, so that launch latency does not count);
+    shapes of a billion multiply-adds or more get ``reps // 10`` timings.
+    """
+    per_timing = per_timing or (50 if torch.device(device).type == "cuda" else 1)
     out = {}
-    for name, (m, k, n) in {"256x400x300": (256, 400, 300), "1024x1024x1024": (1024, 1024, 1024)}.items():
-        a, b = torch.randn(m, k), torch.randn(k, n)
+    for name, (m, k, n) in (shapes or MATMUL_SHAPES).items():
+        a, b = torch.randn(m, k, device=device, dtype=dtype), torch.randn(k, n, device=device, dtype=dtype)
         for _ in range(10):
             a @ b
         ts = []
-        for _ in range(reps if m < 1024 else 20):
+        for _ in range(reps if m * k * n < 1e9 else max(2, reps // 10)):
+            synchronize(device)
             t0 = time.perf_counter()
-            a @ b
-            ts.append(time.perf_counter() - t0)
+            for _ in range(per_timing):
+                a @ b
+            synchronize(device)
+            ts.append((time.perf_counter() - t0) / per_timing)
         out[name] = 2 * m * k * n / statistics.median(ts) / 1e9
     return out
 

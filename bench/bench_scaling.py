@@ -11,6 +11,7 @@ the same run, for the ratio.
     python bench/bench_scaling.py --frames 300 --compile   # also torch.compile ours and the reference
     python bench/bench_scaling.py --modules 6 --seq-len 300 --compile --update-reps 20   # and one update alone
     python bench/bench_scaling.py --modules 6 --seq-len 300 --bc-states 256   # the BC term at 256 states of each batch
+    python bench/bench_scaling.py --modules 1 6 --device cuda   # networks, buffer and updates on a GPU, envs on the CPU
 
 Targets: the six-module loop (T = 300, 1 update per step) costs at most 2.3x the single-module torchrl
 SAC loop per env step eagerly, and at most 2.0x compiled; the six-module update, compiled, reaches
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import time
 from statistics import median
+from typing import Sequence
 import warnings
 
 import torch
@@ -38,13 +40,16 @@ warnings.filterwarnings("ignore")
 SUBSETS = {1: PAPER_MODULES[:1], 2: PAPER_MODULES[:2], 4: PAPER_MODULES[:4], 6: PAPER_MODULES}
 
 
-def crail_loop(m: int, args, compile: bool = False) -> float:
+def crail_loop(modules: int | Sequence[str], args, compile: bool = False, **build) -> float:
+    """Steps per second of our loop: ``modules`` is M (the first M of the paper's six) or a list of
+    module names; ``build`` overrides ``CRAIL.build`` arguments (beta 0.05 and bc_coef 0.1 by default)."""
+    names = list(SUBSETS[modules]) if isinstance(modules, int) else list(modules)
     env = make_env("halfcheetah", seed=0)
-    crail = CRAIL.build(list(SUBSETS[m]), 17, env.full_action_spec["action"], beta=0.05, bc_coef=0.1, seq_len=args.seq_len,
-                        compile=compile, bc_states=args.bc_states)
+    crail = CRAIL.build(names, 17, env.full_action_spec["action"], **{"beta": 0.05, "bc_coef": 0.1, **build},
+                        seq_len=args.seq_len, compile=compile, bc_states=args.bc_states, device=args.device)
     # the recipe's sampler: T stored steps serve REINFORCE (the slice sampler would wait for K * T)
     transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len,
-                                                 sequence_sampler="window")
+                                                 sequence_sampler="window", device=args.device)
     def update():
         crail.update(transitions.sample(), sample_sequences(sequences) if crail.needs("sequences") else None)
 
@@ -60,15 +65,16 @@ def crail_loop(m: int, args, compile: bool = False) -> float:
 def update_throughput(m: int, args) -> dict[str, float]:
     """One update of M modules alone: its FLOPs (counted at dispatch), and its median ms eager
     and, with ``--compile``, compiled, interleaved on the same batches."""
-    from bench_losses import update_flops
+    from bench_losses import synchronize, update_flops
 
     env = make_env("halfcheetah", seed=0)
     learners = {"eager": False, **({"compiled": True} if args.compile else {})}
     crails = {k: CRAIL.build(list(SUBSETS[m]), 17, env.full_action_spec["action"], beta=0.05, bc_coef=0.1,
-                             seq_len=args.seq_len, compile=c, bc_states=args.bc_states) for k, c in learners.items()}
+                             seq_len=args.seq_len, compile=c, bc_states=args.bc_states, device=args.device)
+              for k, c in learners.items()}
     transitions, sequences = make_replay_buffers(100_000, args.batch, args.num_sequences, args.seq_len,
-                                                 sequence_sampler="window")
-    collector = Collector(env, crails["eager"].mixture, frames_per_batch=args.frames_per_batch, total_frames=args.warmup)
+                                                 sequence_sampler="window", device=args.device)
+    collector = make_collector(env, crails["eager"].mixture, args.frames_per_batch, args.warmup, args.device)
     for data in collector:
         transitions.extend(data.reshape(-1))
     collector.shutdown()
@@ -82,26 +88,32 @@ def update_throughput(m: int, args) -> dict[str, float]:
             c.update(*batches[0])
     for i in range(args.update_reps):
         for k, c in crails.items():
+            synchronize(args.device)
             t0 = time.perf_counter()
             c.update(*batches[i % len(batches)])
+            synchronize(args.device)
             times[k].append(time.perf_counter() - t0)
     return {"gflop": flops / 1e9, **{k: median(v) * 1e3 for k, v in times.items()}}
 
 
-def torchrl_sac_loop(args, compile: bool = False) -> float:
+def torchrl_sac_loop(args, compile: bool = False, num_cells: Sequence[int] = (400, 300)) -> float:
+    """Steps per second of the reference loop: torchrl's ``SACLoss`` (v2, two Q networks) on
+    ``num_cells`` networks (the paper's (400, 300) by default; torchrl's SAC recipe has (256, 256))."""
     env = make_env("halfcheetah", seed=0)
     spec = env.full_action_spec["action"]
-    actor_net = nn.Sequential(MLP(in_features=17, out_features=12, num_cells=[400, 300], activation_class=nn.ReLU),
+    actor_net = nn.Sequential(MLP(in_features=17, out_features=12, num_cells=list(num_cells), activation_class=nn.ReLU),
                               NormalParamExtractor())
+    # the bounds as tensors on the device, as torchrl's SAC recipe gives them (numbers would be copied to it in every call)
+    bounds = {"low": spec.space.low.to(args.device), "high": spec.space.high.to(args.device)}
     actor = ProbabilisticActor(TensorDictModule(actor_net, ["observation"], ["loc", "scale"]), in_keys=["loc", "scale"],
-                               spec=spec, distribution_class=TanhNormal, return_log_prob=True)
-    q = ValueOperator(MLP(in_features=23, out_features=1, num_cells=[400, 300], activation_class=nn.ReLU),
+                               spec=spec, distribution_class=TanhNormal, distribution_kwargs=bounds, return_log_prob=True)
+    q = ValueOperator(MLP(in_features=23, out_features=1, num_cells=list(num_cells), activation_class=nn.ReLU),
                       in_keys=["observation", "action"])
-    loss = SACLoss(actor, q)
+    loss = SACLoss(actor.to(args.device), q.to(args.device))
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
     opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
-    transitions, _ = make_replay_buffers(100_000, args.batch, 1, 1)
+    transitions, _ = make_replay_buffers(100_000, args.batch, 1, 1, device=args.device)
 
     def losses(batch):
         out = loss(batch)
@@ -119,10 +131,17 @@ def torchrl_sac_loop(args, compile: bool = False) -> float:
     return _loop(env, actor, transitions, update, args)
 
 
+def make_collector(env, policy, frames_per_batch: int, total_frames: int, device) -> Collector:
+    """The recipe's collector: the env on the CPU; the policy, and the data it stores, on ``device``."""
+    return Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
+                     env_device="cpu", policy_device=device, storing_device=device)
+
+
 def _loop(env, policy, transitions, update, args, on_start=None) -> float:
     """Steps per second over ``args.frames`` frames, after ``args.warmup`` frames
-    (``on_start()`` is called when the timing starts)."""
-    collector = Collector(env, policy, frames_per_batch=args.frames_per_batch, total_frames=args.warmup + args.frames)
+    (``on_start()`` is called when the timing starts); with ``args.max_seconds``, the timing
+    also stops after the first batch that ends past that many seconds."""
+    collector = make_collector(env, policy, args.frames_per_batch, args.warmup + args.frames, args.device)
     budget, seen, t0 = 0.0, 0, None
     for data in collector:
         transitions.extend(data.reshape(-1))
@@ -135,6 +154,8 @@ def _loop(env, policy, transitions, update, args, on_start=None) -> float:
             if on_start is not None:
                 on_start()
             t0, start = time.perf_counter(), seen
+        elif t0 is not None and args.max_seconds is not None and time.perf_counter() - t0 > args.max_seconds:
+            break
     collector.shutdown()
     return (seen - start) / (time.perf_counter() - t0)
 
@@ -159,6 +180,10 @@ def main():
                         help="CRAIL.build(bc_states=...): the BC term at that many states of each batch (default: all)")
     parser.add_argument("--update-reps", type=int, default=0,
                         help="also time this many updates of the largest M alone, against the matmul peak")
+    parser.add_argument("--device", default="cpu",
+                        help="networks, replay storage and updates: cpu or cuda (the envs stay on the CPU)")
+    parser.add_argument("--max-seconds", type=float, default=None,
+                        help="stop timing a loop after the first batch past this many seconds (default: all --frames)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(not args.keep_denormals)  # as the recipe does
@@ -195,7 +220,7 @@ def main():
 
         m = max(args.modules)
         u = update_throughput(m, args)
-        peak = matmul_peak_gflops()["256x400x300"]
+        peak = matmul_peak_gflops(device=args.device)["256x400x300"]
         print(f"\none update of the {m} modules, alone ({args.update_reps} interleaved reps, median); "
               f"float32 matmul peak at 256x400x300 in this run: {peak:.0f} GFLOP/s")
         for k, ms in u.items():
