@@ -79,6 +79,7 @@ SAC_MODULES: dict[str, dict[str, Any]] = {
     "sac2-nn256": {"preset": "NN256", "actor": "state_dependent", "value_network": False, "loss": dict(SAC2_DEFAULTS)},
 }
 MODES = ("eager", "cudagraphs", "compiled", "compiled+cudagraphs")
+PARTS = ("peak", "updates_eager", "loop_single", "loop_six", "updates_cudagraphs", "updates_compiled", "loop_single_compiled")
 SIDES = ("torchrl", "ours")
 
 
@@ -483,6 +484,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=None, help="folder for device_report.json and device_report.csv")
     parser.add_argument("--budget-s", type=float, default=330.0, help="wall-clock budget of the run, from the start of the process")
     parser.add_argument("--tiny", action="store_true", help="a few reps and frames: every part in seconds (for a test)")
+    parser.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS), metavar="PART",
+                        help=f"the parts to run, always in this order (default: all): {', '.join(PARTS)}; the machine's "
+                             "description is always printed")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                         help="the compiled parts (default: on a CUDA device, and not with --tiny)")
     parser.add_argument("--batch", type=int, default=256, help="transitions per SAC update")
@@ -505,8 +509,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     report.data["settings"] = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
     cuda = torch.device(args.device).type == "cuda"
     no_compile = None if args.compile else "compiled parts are off (--no-compile, or --tiny, or no CUDA device)"
+
+    def skip(part: str, reason: str | None = None) -> str | None:
+        return reason if part in args.parts else "not in --parts"
+
     report.run("machine", 0, lambda: machine(args))
-    peak = report.run("peak", 10, lambda: peaks(args, size))
+    peak = report.run("peak", 10, lambda: peaks(args, size), skip=skip("peak"))
     compile_estimate = {"s": 60.0 if cuda else 300.0}  # seconds one compilation needs, updated as they happen
     benches = {m: UpdateBench(m, args, size, report.left, compile_estimate) for m in SAC_MODULES}
 
@@ -517,14 +525,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             add_flop_rates(out[module], peak)
         return out
 
-    report.run("updates_eager", 20, lambda: updates(("eager",)))
-    single = report.run("loop_single", 2 * args.loop_seconds + 30, lambda: loop_single(args, size))
-    report.run("loop_six", 2 * args.loop_seconds + 60, lambda: loop_six(args, size, single))
+    report.run("updates_eager", 20, lambda: updates(("eager",)), skip=skip("updates_eager"))
+    single = report.run("loop_single", 2 * args.loop_seconds + 30, lambda: loop_single(args, size), skip=skip("loop_single"))
+    report.run("loop_six", 2 * args.loop_seconds + 60, lambda: loop_six(args, size, single), skip=skip("loop_six"))
     # CUDA graphs after the loops: a failed capture must not cost (b) and (c)
-    report.run("updates_cudagraphs", 20, lambda: updates(("eager", "cudagraphs")))
-    report.run("updates_compiled", compile_estimate["s"], lambda: updates(MODES), skip=no_compile)
+    report.run("updates_cudagraphs", 20, lambda: updates(("eager", "cudagraphs")), skip=skip("updates_cudagraphs"))
+    report.run("updates_compiled", compile_estimate["s"], lambda: updates(MODES), skip=skip("updates_compiled", no_compile))
     report.run("loop_single_compiled", 2 * args.loop_seconds + 2 * compile_estimate["s"] + 30,
-               lambda: loop_single(args, size, compile=True), skip=no_compile)
+               lambda: loop_single(args, size, compile=True), skip=skip("loop_single_compiled", no_compile))
     summary(report)
     return report.data
 
