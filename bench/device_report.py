@@ -133,8 +133,9 @@ class Report:
         return self.budget_s - self.elapsed()
 
     def run(self, part: str, needs_s: float, fn: Callable[[], dict[str, Any]], skip: str | None = None) -> dict[str, Any] | None:
-        """Runs ``fn`` as ``part`` unless ``skip`` says why not or fewer than ``needs_s`` seconds are left."""
-        if skip is None and self.left() < needs_s:
+        """Runs ``fn`` as ``part`` unless ``skip`` says why not or fewer than ``needs_s`` seconds are left
+        (a part that needs 0 s always runs)."""
+        if skip is None and needs_s > 0 and self.left() < needs_s:
             skip = f"{self.left():.0f} s of the {self.budget_s:.0f} s budget left, this part needs about {needs_s:.0f} s"
         print(f"\n== {part} ({self.elapsed():.0f} s into the run)", flush=True)
         if skip is not None:
@@ -144,9 +145,9 @@ class Report:
             return None
         t0 = time.monotonic()
         try:
-            with deadline(self.left()):
+            with deadline(self.left() if needs_s > 0 else None):
                 result = fn()
-        except OutOfTime as err:  # a compilation or a warm-up that ran past the budget
+        except OutOfTime as err:  # a compilation or a warm-up that ran past the budget; what it wrote stays
             print(f"   stopped: {err}", flush=True)
             self.data["parts"][part] = {"status": "stopped", "reason": str(err)}
             self.save()
@@ -180,9 +181,10 @@ class OutOfTime(BaseException):
 
 
 @contextlib.contextmanager
-def deadline(seconds: float) -> Iterator[None]:
-    """Raises :class:`OutOfTime` in the block once ``seconds`` have passed (a timer signal, on Linux)."""
-    if not hasattr(signal, "setitimer"):
+def deadline(seconds: float | None) -> Iterator[None]:
+    """Raises :class:`OutOfTime` in the block once ``seconds`` have passed (a timer signal, on Linux;
+    ``None``: no limit)."""
+    if seconds is None or not hasattr(signal, "setitimer"):
         yield
         return
 
@@ -518,19 +520,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     compile_estimate = {"s": 60.0 if cuda else 300.0}  # seconds one compilation needs, updated as they happen
     benches = {m: UpdateBench(m, args, size, report.left, compile_estimate) for m in SAC_MODULES}
 
-    def updates(modes: tuple[str, ...]) -> dict[str, Any]:
-        out = {}
+    def updates(part: str, modes: tuple[str, ...]) -> dict[str, Any]:
+        out = report.data.setdefault(part, {})  # module by module: a part stopped by the budget keeps the modules it finished
         for module, bench in benches.items():
             out[module] = bench.time(modes)
             add_flop_rates(out[module], peak)
+            report.save()
         return out
 
-    report.run("updates_eager", 20, lambda: updates(("eager",)), skip=skip("updates_eager"))
+    report.run("updates_eager", 20, lambda: updates("updates_eager", ("eager",)), skip=skip("updates_eager"))
     single = report.run("loop_single", 2 * args.loop_seconds + 30, lambda: loop_single(args, size), skip=skip("loop_single"))
     report.run("loop_six", 2 * args.loop_seconds + 60, lambda: loop_six(args, size, single), skip=skip("loop_six"))
     # CUDA graphs after the loops: a failed capture must not cost (b) and (c)
-    report.run("updates_cudagraphs", 20, lambda: updates(("eager", "cudagraphs")), skip=skip("updates_cudagraphs"))
-    report.run("updates_compiled", compile_estimate["s"], lambda: updates(MODES), skip=skip("updates_compiled", no_compile))
+    report.run("updates_cudagraphs", 20, lambda: updates("updates_cudagraphs", ("eager", "cudagraphs")), skip=skip("updates_cudagraphs"))
+    report.run("updates_compiled", compile_estimate["s"], lambda: updates("updates_compiled", MODES),
+               skip=skip("updates_compiled", no_compile))
     report.run("loop_single_compiled", 2 * args.loop_seconds + 2 * compile_estimate["s"] + 30,
                lambda: loop_single(args, size, compile=True), skip=skip("loop_single_compiled", no_compile))
     summary(report)
