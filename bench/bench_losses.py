@@ -85,9 +85,10 @@ class Update:
 make_update = Update
 
 
-def synchronize(device: torch.device | str) -> None:
-    """Waits for the work queued on ``device`` (a CUDA device; nothing to wait for on the CPU)."""
-    if torch.device(device).type == "cuda":
+def synchronize(device: torch.device | str | None) -> None:
+    """Waits for the work queued on ``device`` (a CUDA device; nothing to wait for on the CPU, or
+    for ``None``, the device of a tensordict that has none)."""
+    if device is not None and torch.device(device).type == "cuda":
         torch.cuda.synchronize(device)
 
 
