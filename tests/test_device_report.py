@@ -2,9 +2,11 @@
 HalfCheetah env, real losses, buffers and collectors, a few reps and frames of each part."""
 import csv
 import importlib
+import importlib.metadata
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -151,3 +153,16 @@ def test_a_part_past_the_budget_is_stopped_and_keeps_what_it_wrote(tmp_path, mon
     assert data["parts"]["slow"]["status"] == "stopped" and data["slow"] == {"first": 1.0}
     assert report.run("later", 1.0, lambda: {}) is None  # the budget is spent: skipped
     assert report.data["parts"]["later"]["status"] == "skipped"
+
+
+def test_the_wheels_are_the_versions_tested_here():
+    """bench/device_wheels.sh pins every wheel it carries to the version installed here, once each."""
+    script = ROOT / "bench" / "device_wheels.sh"
+    assert subprocess.run(["bash", "-n", str(script)]).returncode == 0
+    block = re.search(r"^PACKAGES=\((.*?)^\)", script.read_text(), re.S | re.M).group(1)
+    pins = re.findall(r"^\s*([^#\n]*)", block, re.M)
+    pins = dict(p.split("==") for line in pins for p in line.split())
+    assert {"torchrl", "tensordict", "gymnasium", "mujoco"} <= set(pins)
+    assert len(pins) == len({name.lower().replace("_", "-") for name in pins})
+    for name, version in pins.items():
+        assert importlib.metadata.version(name) == version, name
