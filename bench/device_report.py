@@ -40,7 +40,6 @@ import argparse
 import contextlib
 import copy
 import csv
-import importlib
 import json
 import logging
 import math
@@ -56,6 +55,7 @@ from typing import Any, Callable, Iterator
 import torch
 import yaml
 from tensordict.nn import CudaGraphModule, ProbabilisticTensorDictModule
+from torchrl.data import PrioritizedSampler
 from torchrl.objectives import LossModule, SACLoss, SoftUpdate
 
 from bench_losses import ACT, OBS, SPEC, Update, batch, matmul_peak_gflops, synchronize, time_pair, update_flops
@@ -236,8 +236,8 @@ def machine(args: argparse.Namespace) -> dict[str, Any]:
         "numpy": numpy.__version__, "python": platform.python_version(), "cpu": cpu_model(), "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(), "float32_matmul_precision": torch.get_float32_matmul_precision(),
     }
-    try:  # torchrl's C++ extension (prioritized replay only) is built against one torch version
-        importlib.import_module("torchrl._torchrl")
+    try:  # torchrl's C++ extension, built against one torch version: only prioritized replay needs it
+        PrioritizedSampler(max_capacity=8, alpha=0.6, beta=0.4)
         info["torchrl_extension"] = "loaded"
     except Exception as err:
         info["torchrl_extension"] = f"not loaded ({type(err).__name__}: {str(err).splitlines()[0][:200]})"
