@@ -29,6 +29,9 @@ from pathlib import Path
 
 # a sweep on hydra's Ray launcher (docs/scale.md) sends no usage statistics
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+# a local Ray instance (learner.backend=ray, hydra/launcher=ray_local) listens on 127.0.0.1 only. Ray reads this
+# when it is imported, and torchrl imports it below; to join a cluster, start with it at 1 (docs/scale.md)
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
 import hydra  # noqa: E402
 import torch  # noqa: E402
@@ -51,6 +54,7 @@ from crail_torchrl.learner.checkpoint import (  # noqa: E402
 )
 from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_folder  # noqa: E402
 from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy  # noqa: E402
+from crail_torchrl.ray_local import init_ray, keep_on_loopback  # noqa: E402
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg  # noqa: E402
 from crail_torchrl.record import (  # noqa: E402
     MujocoRenderer, NoGLBackendError, annotate_modules, log_video, record_episode, video_fps, write_video,
@@ -189,6 +193,11 @@ def validate_learner(cfg: DictConfig, device: torch.device) -> None:
     if learner.mode == "async" and learner.backend == "ray" and importlib.util.find_spec("ray") is None:
         raise ValueError("learner.backend=ray needs ray, which is not installed: pip install -e '.[ray]', or use "
                          "learner.backend=processes.")
+    if learner.mode == "async" and learner.backend == "ray":
+        try:
+            keep_on_loopback(OmegaConf.to_container(learner.ray_init, resolve=True))
+        except (ValueError, RuntimeError) as err:
+            raise ValueError(f"learner.ray_init: {err}") from None
 
 
 def module_approximators(cfg: DictConfig) -> dict[str, str]:
@@ -313,8 +322,17 @@ class Preflight(Callback):
             validate(job)
             check_experiment_overrides(job)
             check_sweep_folders(config)
-        except ValueError as err:
+            keep_sweep_on_loopback(config)
+        except (ValueError, RuntimeError) as err:
             raise SystemExit(f"{type(err).__name__}: {err}") from None
+
+
+def keep_sweep_on_loopback(config: DictConfig) -> None:
+    """Before hydra's Ray launcher starts or joins Ray: a local instance on the loopback address
+    (``hydra/launcher=ray_local``) needs ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, a cluster needs it unset or 1."""
+    launcher = config.hydra.launcher
+    if str(launcher.get("_target_", "")).endswith(".RayLauncher"):
+        keep_on_loopback(OmegaConf.to_container(launcher.ray.init, resolve=True))
 
 
 def _without_hydra(config: DictConfig) -> DictConfig:
@@ -431,10 +449,7 @@ def make_learners(cfg: DictConfig, crail: CRAIL, transitions, sequences, frames:
     started with the non-null ``learner.ray_init`` arguments."""
     make_replay = None
     if cfg.learner.backend == "ray":
-        import ray
-
-        if not ray.is_initialized():
-            ray.init(**{k: v for k, v in OmegaConf.to_container(cfg.learner.ray_init, resolve=True).items() if v is not None})
+        init_ray(OmegaConf.to_container(cfg.learner.ray_init, resolve=True))
         make_replay = replay_factory(cfg, crail)
     # a resumed run seeds its workers afresh: their replay samples do not repeat the first start's
     return AsyncLearners(crail, transitions, sequences, groups=learner_groups(cfg), sync_every=cfg.learner.sync_every,

@@ -80,7 +80,7 @@ learner:
                              # its update count); the collector pulls the latest published before every batch
   ray_init:                  # backend=ray, no Ray instance connected yet: ray.init's arguments (null ones left out);
     address: local           # a new instance on this machine, loopback only, no dashboard. A cluster: address=auto,
-    num_cpus: null           # include_dashboard=null, _node_ip_address=null
+    num_cpus: null           # include_dashboard=null, _node_ip_address=null, and RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=1 (docs/scale.md)
     include_dashboard: false
     _node_ip_address: 127.0.0.1
 
