@@ -74,6 +74,55 @@ def report(mode: str, run_dir: Path) -> None:
         print(f"  {step:>10}{clock.get(step, float('nan')):>10.1f}{greedy[step]:>12.1f}{stochastic.get(step, float('nan')):>12.1f}")
 
 
+def figure(folders: dict[str, Path], path: Path) -> None:
+    """The two runs side by side against training seconds, from their CSV logs only: the evaluations of the
+    greedy and stochastic mixture with the training episodes' returns, and every module's updates (its
+    published version when asynchronous; frames past the first update when synchronous)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (returns, updates) = plt.subplots(1, 2, figsize=(11, 4))
+    for (mode, run_dir), color in zip(folders.items(), ("tab:blue", "tab:red")):
+        clock = read_scalar(run_dir, "train/seconds")
+        for name, style in (("eval/mixture/return", "o-"), ("eval/mixture_stochastic/return", "s--")):
+            curve = read_scalar(run_dir, name)
+            steps = [s for s in sorted(curve) if s in clock]
+            returns.plot([clock[s] for s in steps], [curve[s] for s in steps], style, color=color,
+                         label=f"{mode}: mixture, {'greedy' if name == 'eval/mixture/return' else 'stochastic'}")
+        episodes = read_scalar(run_dir, "train/episode_return")
+        steps = [s for s in sorted(episodes) if s in clock]
+        returns.plot([clock[s] for s in steps], [episodes[s] for s in steps], ".", color=color, alpha=0.4,
+                     label=f"{mode}: training episodes")
+        versions = sorted((run_dir / "logs" / "scalars" / "learner").glob("*/version.csv"))
+        if versions:
+            for path_ in versions:
+                curve = read_scalar(run_dir, f"learner/{path_.parent.name}/version")
+                steps = [s for s in sorted(curve) if s in clock]
+                updates.plot([clock[s] for s in steps], [curve[s] for s in steps], color=color,
+                             linestyle="-" if path_.parent.name.endswith("_nn") else ":",
+                             label=f"{mode}: {path_.parent.name}")
+        else:  # every module updated updates_per_frame times per frame from the first logged update phase on
+            from omegaconf import OmegaConf
+
+            per_frame = OmegaConf.load(run_dir / "config.yaml").collector.updates_per_frame
+            actor_log = sorted((run_dir / "logs" / "scalars" / "loss").glob("*/loss_actor.csv"))[0]
+            logged = sorted(read_scalar(run_dir, f"loss/{actor_log.parent.name}/loss_actor"))
+            begin = logged[0] - (logged[1] - logged[0])  # the frame before the first update phase's batch
+            steps = sorted(clock)
+            updates.plot([clock[s] for s in steps], [per_frame * max(0, s - begin) for s in steps], color=color,
+                         label=f"{mode}: every module")
+    returns.set(xlabel="training seconds", ylabel="return (HalfCheetah-v5)", title="returns")
+    updates.set(xlabel="training seconds", ylabel="updates of a module", title="updates")
+    returns.legend(fontsize=7)
+    updates.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1800.0, help="training seconds of each run (collector.max_seconds)")
@@ -91,7 +140,12 @@ def main() -> None:
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES, help="which runs to make")
     parser.add_argument("--override", nargs="*", default=[], help="more recipe overrides for both runs (key=value)")
     parser.add_argument("--out", default="runs/async_vs_sync", help="folder of the two run folders")
+    parser.add_argument("--figure", default=None, help="draw the two runs' curves from the CSV logs under --out into this "
+                        "PNG file, and run nothing (the logs may be a summary without checkpoints, e.g. docs/async_vs_sync)")
     args = parser.parse_args()
+    if args.figure:
+        figure({mode: Path(args.out) / mode for mode in args.modes}, Path(args.figure))
+        return
     folders = {mode: run(mode, args) for mode in args.modes}
     for mode, run_dir in folders.items():
         report(mode, run_dir)
