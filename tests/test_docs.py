@@ -16,7 +16,7 @@ DOCS = sorted((ROOT / "docs").glob("*.md"))
 PAGES = [ROOT / "README.md", *DOCS]
 SCRIPTS = sorted(p for folder in ("recipes", "bench") for p in (ROOT / folder).glob("*.py")
                  if 'if __name__ == "__main__"' in p.read_text())
-COMMAND = re.compile(r"((?:\.venv/bin/)?python (?:recipes|bench)/[\w./-]+\.py[^`\n]*)")
+COMMAND = re.compile(r"((?:[A-Z][A-Z0-9_]*=\S+ )*(?:\.venv/bin/)?python (?:recipes|bench)/[\w./-]+\.py[^`\n]*)")
 
 
 def python_blocks(page: Path) -> list[str]:
@@ -68,14 +68,16 @@ ALL_COMMANDS = sorted({(page.name, c) for page in PAGES for c in shell_commands(
 
 
 def test_the_docs_hold_commands():
-    names = {c.split()[1] for _, c in ALL_COMMANDS}
+    names = {next(w for w in c.split() if w.endswith(".py")) for _, c in ALL_COMMANDS}
     assert {"recipes/train.py", "recipes/plot.py"} <= names and len(ALL_COMMANDS) > 20
 
 
 @pytest.mark.parametrize("page,command", ALL_COMMANDS, ids=[f"{p}:{c[:60]}" for p, c in ALL_COMMANDS])
-def test_shell_commands_compose(page, command, tmp_path):
-    words = shlex.split(command.replace("<", "'<").replace(">", ">'"))[1:]
-    script, args = words[0], words[1:]
+def test_shell_commands_compose(page, command, tmp_path, monkeypatch):
+    words = shlex.split(command.replace("<", "'<").replace(">", ">'"))
+    while re.fullmatch(r"[A-Z][A-Z0-9_]*=\S*", words[0]):  # the command's environment
+        monkeypatch.setenv(*words.pop(0).split("=", 1))
+    script, args = words[1], words[2:]
     if script == "recipes/train.py":  # hydra: the config composes with these overrides and passes every check
         if "-m" in args:  # a sweep: each of its first values, hydra's own settings composed too
             args = [a.split(",")[0] if "=" in a and "[" not in a else a for a in args if a != "-m"]
