@@ -6,7 +6,6 @@ import importlib.metadata
 import json
 import math
 import os
-import re
 import subprocess
 import sys
 import time
@@ -159,10 +158,11 @@ def test_the_wheels_are_the_versions_tested_here():
     """bench/device_wheels.sh pins every wheel it carries to the version installed here, once each."""
     script = ROOT / "bench" / "device_wheels.sh"
     assert subprocess.run(["bash", "-n", str(script)]).returncode == 0
-    block = re.search(r"^PACKAGES=\((.*?)^\)", script.read_text(), re.S | re.M).group(1)
-    pins = re.findall(r"^\s*([^#\n]*)", block, re.M)
-    pins = dict(p.split("==") for line in pins for p in line.split())
-    assert {"torchrl", "tensordict", "gymnasium", "mujoco"} <= set(pins)
-    assert len(pins) == len({name.lower().replace("_", "-") for name in pins})
+    out = subprocess.run(["bash", str(script)], cwd=ROOT, env=dict(os.environ, PRINT_PINS="1", PYTHON=sys.executable),
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    pins = dict(line.split("==") for line in out.stdout.split())
+    assert {"torchrl", "tensordict", "gymnasium", "mujoco", "mujoco-core", "glfw"} <= set(pins)
+    assert len(pins) == len(out.stdout.split()) == len({name.lower().replace("_", "-") for name in pins})
     for name, version in pins.items():
         assert importlib.metadata.version(name) == version, name
