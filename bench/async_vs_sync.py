@@ -74,6 +74,12 @@ def report(mode: str, run_dir: Path) -> None:
         print(f"  {step:>10}{clock.get(step, float('nan')):>10.1f}{greedy[step]:>12.1f}{stochastic.get(step, float('nan')):>12.1f}")
 
 
+def against_seconds(curve: dict[int, float], clock: dict[int, float]) -> tuple[list[float], list[float]]:
+    """A logged curve (frame -> value) against the training seconds at those frames."""
+    steps = [s for s in sorted(curve) if s in clock]
+    return [clock[s] for s in steps], [curve[s] for s in steps]
+
+
 def figure(folders: dict[str, Path], path: Path) -> None:
     """The two runs side by side against training seconds, from their CSV logs only: the evaluations of the
     greedy and stochastic mixture with the training episodes' returns, and every module's updates (its
@@ -87,20 +93,14 @@ def figure(folders: dict[str, Path], path: Path) -> None:
     for (mode, run_dir), color in zip(folders.items(), ("tab:blue", "tab:red")):
         clock = read_scalar(run_dir, "train/seconds")
         for name, style in (("eval/mixture/return", "o-"), ("eval/mixture_stochastic/return", "s--")):
-            curve = read_scalar(run_dir, name)
-            steps = [s for s in sorted(curve) if s in clock]
-            returns.plot([clock[s] for s in steps], [curve[s] for s in steps], style, color=color,
+            returns.plot(*against_seconds(read_scalar(run_dir, name), clock), style, color=color,
                          label=f"{mode}: mixture, {'greedy' if name == 'eval/mixture/return' else 'stochastic'}")
-        episodes = read_scalar(run_dir, "train/episode_return")
-        steps = [s for s in sorted(episodes) if s in clock]
-        returns.plot([clock[s] for s in steps], [episodes[s] for s in steps], ".", color=color, alpha=0.4,
+        returns.plot(*against_seconds(read_scalar(run_dir, "train/episode_return"), clock), ".", color=color, alpha=0.4,
                      label=f"{mode}: training episodes")
         versions = sorted((run_dir / "logs" / "scalars" / "learner").glob("*/version.csv"))
         if versions:
             for path_ in versions:
-                curve = read_scalar(run_dir, f"learner/{path_.parent.name}/version")
-                steps = [s for s in sorted(curve) if s in clock]
-                updates.plot([clock[s] for s in steps], [curve[s] for s in steps], color=color,
+                updates.plot(*against_seconds(read_scalar(run_dir, f"learner/{path_.parent.name}/version"), clock), color=color,
                              linestyle="-" if path_.parent.name.endswith("_nn") else ":",
                              label=f"{mode}: {path_.parent.name}")
         else:  # every module updated updates_per_frame times per frame from the first logged update phase on

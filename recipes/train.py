@@ -54,8 +54,8 @@ from crail_torchrl.learner.checkpoint import (  # noqa: E402
 )
 from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_folder  # noqa: E402
 from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy  # noqa: E402
-from crail_torchrl.ray_local import init_ray, keep_on_loopback  # noqa: E402
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg  # noqa: E402
+from crail_torchrl.ray_local import init_ray, keep_on_loopback  # noqa: E402
 from crail_torchrl.record import (  # noqa: E402
     MujocoRenderer, NoGLBackendError, annotate_modules, log_video, record_episode, video_fps, write_video,
 )
