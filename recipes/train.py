@@ -40,6 +40,7 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from hydra.experimental.callback import Callback  # noqa: E402
 from hydra.types import RunMode  # noqa: E402
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict, read_write  # noqa: E402
+from tensordict import TensorDictBase  # noqa: E402
 from torchrl.collectors import Collector, MultiSyncCollector  # noqa: E402
 from torchrl.envs import ParallelEnv, SerialEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
@@ -536,19 +537,49 @@ def mass_change_frame(cfg: DictConfig) -> int | None:
 
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate(policy, env, episodes: int, max_steps: int, exploration: ExplorationType = ExplorationType.DETERMINISTIC,
-             record=None) -> float:
-    """Mean return of ``policy`` over ``episodes`` episodes (paper: 10 per module), greedy by default.
-    ``record(policy, exploration)``, if given, runs the first episode instead (rendering it) and returns its rollout."""
-    returns = []
+def eval_rollouts(policy, env, episodes: int, max_steps: int,
+                  exploration: ExplorationType = ExplorationType.DETERMINISTIC, record=None) -> list[TensorDictBase]:
+    """``episodes`` episodes of ``policy``, greedy by default. ``record(policy, exploration)``, if given,
+    runs the first episode instead (rendering it) and returns its rollout."""
+    out = []
     with set_exploration_type(exploration):
         for i in range(episodes):
             if i == 0 and record is not None:
-                td = record(policy, exploration)
+                out.append(record(policy, exploration))
             else:
-                td = env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=True)
-            returns.append(td["next", "reward"].sum().item())
-    return sum(returns) / max(len(returns), 1)
+                out.append(env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=True))
+    return out
+
+
+def mean_return(rollouts: list[TensorDictBase]) -> float:
+    return sum(td["next", "reward"].sum().item() for td in rollouts) / max(len(rollouts), 1)
+
+
+def evaluate(policy, env, episodes: int, max_steps: int, exploration: ExplorationType = ExplorationType.DETERMINISTIC,
+             record=None) -> float:
+    """Mean return of ``policy`` over ``episodes`` episodes (paper: 10 per module), greedy by default."""
+    return mean_return(eval_rollouts(policy, env, episodes, max_steps, exploration, record))
+
+
+def discounted_return(reward: torch.Tensor, gamma: float) -> float:
+    """G_0 = sum_t gamma^t r_t of one episode's rewards (``[T]`` or ``[T, 1]``), the quantity V(x_0) estimates."""
+    reward = reward.reshape(-1).double()
+    return float((gamma ** torch.arange(reward.numel(), dtype=torch.float64) * reward).sum())
+
+
+def value_calibration(crail: CRAIL, rollouts: dict[str, list[TensorDictBase]], gamma: float) -> dict[str, dict]:
+    """For every module: the mean over its evaluation episodes of its own mixing value V_i(x_0) at the first
+    state (what Eq. 2 compares) and of the discounted return G_0 it then collected. A V_i far above G_0 is
+    an optimistic value, which draws the mixing weight onto module i."""
+    out = {}
+    for i, (name, episodes) in enumerate(rollouts.items()):
+        if not episodes:
+            continue
+        first = torch.stack([td[0] for td in episodes])
+        values = crail.mixture.state_values(first)[..., i]
+        g0 = [discounted_return(td["next", "reward"], gamma) for td in episodes]
+        out[name] = {"value": values.mean().item(), "discounted_return": sum(g0) / len(g0)}
+    return out
 
 
 def evaluate_baselines(env, cfg: DictConfig) -> dict[str, float]:
@@ -561,20 +592,32 @@ def evaluate_baselines(env, cfg: DictConfig) -> dict[str, float]:
             "uniform random": evaluate(UniformRandomPolicy(spec), env, n, steps, ExplorationType.RANDOM)}
 
 
-def evaluate_all(crail: CRAIL, env, cfg: DictConfig, videos: EvalVideos | None = None, step: int = 0) -> dict[str, float]:
-    """Every module alone (greedy), the mixture greedy (``mixture``: the top-weighted module's
-    mean action) and the mixture stochastic (``mixture_stochastic``: pi_bar itself). With ``videos``,
-    the first episode of the mixture (and of every module, ``eval.video_modules``) is recorded."""
+def evaluate_all(crail: CRAIL, env, cfg: DictConfig, videos: EvalVideos | None = None,
+                 step: int = 0) -> tuple[dict[str, float], dict[str, dict]]:
+    """The mean returns of every module alone (greedy), the mixture greedy (``mixture``: the top-weighted
+    module's mean action) and the mixture stochastic (``mixture_stochastic``: pi_bar itself), and every
+    module's ``value_calibration``. With ``videos``, the first episode of the mixture (and of every module,
+    ``eval.video_modules``) is recorded."""
     n, steps = cfg.eval.episodes, cfg.eval.max_episode_steps
     single = len(crail.modules) == 1  # one module: the greedy mixture is that module, evaluated here
     def record(name):
         if videos is None or not videos.wants(name, single):
             return None
         return functools.partial(videos.record, name, step, "mixture" if single else name)
-    out = {name: evaluate(m.actor, env, n, steps, record=record(name)) for name, m in crail.modules.items()}
+    episodes = {name: eval_rollouts(m.actor, env, n, steps, record=record(name)) for name, m in crail.modules.items()}
+    out = {name: mean_return(eps) for name, eps in episodes.items()}
     out["mixture"] = next(iter(out.values())) if single else evaluate(crail.mixture, env, n, steps, record=record("mixture"))
     out["mixture_stochastic"] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM)
-    return out
+    return out, value_calibration(crail, episodes, cfg.agent.gamma)
+
+
+def log_evaluation(logger: RunLogger, returns: dict[str, float], calibration: dict[str, dict], step: int) -> None:
+    """``eval/<policy>/return`` for every policy, ``eval/<module>/value`` and ``eval/<module>/discounted_return``."""
+    for name, ret in returns.items():
+        logger.log_scalar(f"eval/{name}/return", ret, step=step)
+    for name, terms in calibration.items():
+        for k, v in terms.items():
+            logger.log_scalar(f"eval/{name}/{k}", v, step=step)
 
 
 class EvalVideos:
@@ -869,6 +912,10 @@ def run(cfg: DictConfig) -> dict:
                 weights = None if weights is None else weights.reshape(-1, len(modules)).mean(0)
                 for name, w in zip(modules, [] if weights is None else weights.tolist()):
                     logger.log_scalar(f"weights/{name}", w, step=step)
+                if weights is not None:  # the V_i(x) of Eq. 2 behind those weights, mean over the batch's states
+                    values = crail.mixture.state_values(data.reshape(-1)).mean(0)
+                    for name, v in zip(modules, values.tolist()):
+                        logger.log_scalar(f"mixing_value/{name}", v, step=step)
                 done = data["next", "done"].reshape(-1)
                 for ret in data["next", "episode_reward"].reshape(-1)[done].tolist():
                     logger.log_scalar("train/episode_return", ret, step=step)
@@ -880,9 +927,8 @@ def run(cfg: DictConfig) -> dict:
                 logger.log_scalar("train/fps", fps, step=step)
                 if step >= counters["next_eval"] and cfg.eval.episodes > 0:
                     with learners_paused(learners):
-                        latest_eval = evaluate_all(crail, eval_env, cfg, videos, step)
-                    for name, ret in latest_eval.items():
-                        logger.log_scalar(f"eval/{name}/return", ret, step=step)
+                        latest_eval, calibration = evaluate_all(crail, eval_env, cfg, videos, step)
+                    log_evaluation(logger, latest_eval, calibration, step)
                     # evaluations at multiples of eval.every_frames (and at the first batch)
                     counters["next_eval"] = (step // cfg.eval.every_frames + 1) * cfg.eval.every_frames
                     counters["last_eval"] = step
@@ -901,9 +947,8 @@ def run(cfg: DictConfig) -> dict:
         learners.close()  # the workers' final states (parameters, optimisers, update counts) into crail
     # the final evaluation, once: a rerun of a finished run finds it done in the checkpoint's counters
     if cfg.eval.episodes > 0 and counters.get("last_eval") != counters["frames"]:
-        latest_eval = evaluate_all(crail, eval_env, cfg, videos, counters["frames"])
-        for name, ret in latest_eval.items():
-            logger.log_scalar(f"eval/{name}/return", ret, step=counters["frames"])
+        latest_eval, calibration = evaluate_all(crail, eval_env, cfg, videos, counters["frames"])
+        log_evaluation(logger, latest_eval, calibration, counters["frames"])
         counters["last_eval"] = counters["frames"]
     save_checkpoint(run_dir, crail, transitions, counters, latest_eval)
     weights = _final_weights(crail, transitions)

@@ -62,6 +62,10 @@ def test_every_configuration_runs_end_to_end(tmp_path, experiment, backend):
     for name in names:
         steps = [s for s, _ in scalar_rows(tmp_path, f"weights/{name}")]
         assert steps == [20, 40]
+        assert [s for s, _ in scalar_rows(tmp_path, f"mixing_value/{name}")] == [20, 40]
+        for key in ("value", "discounted_return"):  # at the first batch (20) and at 40
+            rows = scalar_rows(tmp_path, f"eval/{name}/{key}")
+            assert [s for s, _ in rows] == [20, 40] and all(math.isfinite(v) for _, v in rows)
     assert (tmp_path / "checkpoint" / "state.pt").exists()
     pngs = [Path(f) for f in result["figures"] if f.endswith(".png")]
     assert pngs and all(f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in pngs)
@@ -69,6 +73,30 @@ def test_every_configuration_runs_end_to_end(tmp_path, experiment, backend):
         assert scalar_rows(tmp_path, "train/mass_scale") == [(20.0, 3.0)]  # at half of 40 frames
     if experiment == "cpg":
         assert "cpg" in names
+
+
+def test_discounted_return_by_hand():
+    assert train.discounted_return(torch.tensor([1.0, 2.0, 3.0]), 0.5) == 1.0 + 0.5 * 2.0 + 0.25 * 3.0
+    assert train.discounted_return(torch.tensor([[-2.0], [4.0]]), 0.99) == pytest.approx(-2.0 + 0.99 * 4.0)
+
+
+def test_value_calibration_compares_each_module_value_with_its_own_return(tmp_path):
+    cfg = config(tmp_path, "experiment=crail")
+    _, eval_env, crail, _, _ = train.build(cfg)
+    names = list(crail.modules)
+    rollouts = {name: train.eval_rollouts(m.actor, eval_env, 2, 7) for name, m in crail.modules.items()}
+    out = train.value_calibration(crail, rollouts, 0.9)
+    assert list(out) == names
+    for i, name in enumerate(names):
+        net = crail.modules[name].value_network
+        by_hand_v, by_hand_g = [], []
+        for td in rollouts[name]:
+            with torch.no_grad():  # the module's own V_i at the episode's first state
+                by_hand_v.append(net(td[:1].select(*net.in_keys).clone()).get("state_value").item())
+            rewards = td["next", "reward"].reshape(-1).tolist()
+            by_hand_g.append(sum(0.9**t * r for t, r in enumerate(rewards)))
+        assert out[name]["value"] == pytest.approx(sum(by_hand_v) / 2, rel=1e-5, abs=1e-6)
+        assert out[name]["discounted_return"] == pytest.approx(sum(by_hand_g) / 2, rel=1e-6)
 
 
 @pytest.mark.parametrize("backend", ["gymnasium", "dm_control"])
