@@ -2,13 +2,16 @@
 docs/*.md (recipe overrides composed and checked, script flags known to the script), every --help.
 (README.md's Python blocks: tests/test_readme.py.)"""
 import importlib.util
+import json
 import re
 import shlex
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+from help_texts import SUBPARSERS
 from hydra import compose, initialize_config_dir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,15 +48,24 @@ def _load_train():
 
 
 train = _load_train()
-_help_cache: dict[tuple[str, ...], str] = {}
+_help_texts: dict[str, dict] = {}
 
 
 def script_help(*args: str) -> str:
-    if args not in _help_cache:
-        out = subprocess.run([sys.executable, *args, "--help"], capture_output=True, text=True, cwd=ROOT, timeout=300)
-        assert out.returncode == 0, f"{' '.join(args)} --help failed:\n{out.stderr[-2000:]}"
-        _help_cache[args] = out.stdout
-    return _help_cache[args]
+    """``python <script> [<subcommand>] --help``; every script's texts come from one interpreter
+    (tests/help_texts.py), which imports torch, torchrl and MuJoCo once for all of them."""
+    if not _help_texts:
+        out = Path(tempfile.mkdtemp()) / "help.json"
+        names = [str(p.relative_to(ROOT)) for p in SCRIPTS]
+        run = subprocess.run([sys.executable, str(ROOT / "tests" / "help_texts.py"), str(out), *names],
+                             capture_output=True, text=True, cwd=ROOT, timeout=600)
+        assert run.returncode == 0, f"tests/help_texts.py failed:\n{run.stderr[-2000:]}"
+        _help_texts.update(json.loads(out.read_text()))
+    key = " ".join(args)
+    assert key in _help_texts, f"{key} is not a script or subcommand with a --help: {sorted(_help_texts)}"
+    text = _help_texts[key]
+    assert text["code"] == 0, f"{key} --help failed:\n{text['err'][-2000:]}"
+    return text["out"]
 
 
 @pytest.mark.parametrize("page", [p for p in DOCS if python_blocks(p)], ids=lambda p: p.name)
@@ -87,7 +99,7 @@ def test_shell_commands_compose(page, command, tmp_path, monkeypatch):
         return
     help_args = (script,)
     text = script_help(script)
-    subcommands = re.search(r"\{([\w,-]+)\}", text)
+    subcommands = SUBPARSERS.search(text)
     if subcommands and args and args[0] in subcommands.group(1).split(","):
         help_args = (script, args[0])
         text = script_help(*help_args)

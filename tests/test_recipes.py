@@ -87,7 +87,7 @@ def test_value_calibration_compares_each_module_value_with_its_own_return(tmp_pa
     rollouts = {name: train.eval_rollouts(m.actor, eval_env, 2, 7) for name, m in crail.modules.items()}
     out = train.value_calibration(crail, rollouts, 0.9)
     assert list(out) == names
-    for i, name in enumerate(names):
+    for name in names:
         net = crail.modules[name].value_network
         by_hand_v, by_hand_g = [], []
         for td in rollouts[name]:
