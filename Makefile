@@ -20,8 +20,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# one pytest-xdist worker a core (at most 4); tests marked xdist_group share a worker (the Ray ones, and
+# those of a file with a module-scoped fixture). Plain `pytest` runs the same tests in one process.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --maxprocesses 4 --dist loadgroup
 
 # ruff (pyflakes, pycodestyle, bugbear) on the tree, mypy on the package; settings in pyproject.toml.
 # Both run; the target fails if either finds something.

@@ -148,6 +148,7 @@ def test_async_recipe_on_processes_checkpoints_and_resumes(tmp_path, monkeypatch
     assert set(result["eval"]) == {*MODULES, "mixture", "mixture_stochastic"}
 
 
+@pytest.mark.xdist_group("ray")  # with the other tests that start Ray, one after another (make test)
 def test_async_recipe_on_a_local_ray_instance(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")
     monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")

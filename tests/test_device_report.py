@@ -18,6 +18,9 @@ import torchrl
 
 from crail_torchrl.learner import PAPER_MODULES
 
+# under pytest-xdist (make test) this file's tests share one worker, which builds the module's fixture once
+pytestmark = pytest.mark.xdist_group("device_report")
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "device_report.py"
 CPU_PARTS = ("peak", "updates_eager", "loop_single", "loop_six", "updates_cudagraphs")

@@ -14,6 +14,9 @@ import pytest
 from help_texts import SUBPARSERS
 from hydra import compose, initialize_config_dir
 
+# under pytest-xdist (make test) this file's tests share one worker, which runs the scripts' --help once
+pytestmark = pytest.mark.xdist_group("docs")
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = sorted((ROOT / "docs").glob("*.md"))
 PAGES = [ROOT / "README.md", *DOCS]

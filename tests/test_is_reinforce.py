@@ -17,6 +17,9 @@ from crail_torchrl.modules import StateValueCritic, StochasticActor
 from crail_torchrl.objectives import ISReinforceLoss
 from crail_torchrl.objectives.is_reinforce import WEIGHTINGS
 
+# under pytest-xdist (make test) this file's tests share one worker, which builds the module's fixture once
+pytestmark = pytest.mark.xdist_group("is_reinforce")
+
 # ---------------------------------------------------------------- a tiny batch with one-hot states
 # B = 2 sequences of T = 3 steps; state j = 3k + t is the one-hot e_j of R^8, and e_{6+k} is the
 # next state after the last step of sequence k. pi(u|e_j) = tanh(N(loc_j, s^2)) and V(e_j) = c_j,

@@ -6,6 +6,9 @@ import pytest
 
 from test_recipes import config, scalar_rows, train  # the recipe and its tiny budgets
 
+# under pytest-xdist (make test) this file's tests share one worker, which builds the module's fixture once
+pytestmark = pytest.mark.xdist_group("loggers")
+
 LOGGERS = ["csv", "tensorboard", "wandb"]
 VIDEO = ["eval.video=true", "eval.video_width=64", "eval.video_height=48"]
 

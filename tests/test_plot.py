@@ -8,6 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# under pytest-xdist (make test) this file's tests share one worker, which builds the module's fixture once
+pytestmark = pytest.mark.xdist_group("plot")
+
 PLOT_PY = Path(__file__).resolve().parents[1] / "recipes" / "plot.py"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TASK = "HalfCheetah-v5"

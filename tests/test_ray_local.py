@@ -14,6 +14,9 @@ import pytest
 
 from crail_torchrl.ray_local import LOOPBACK_ENV, connects_to_cluster, keep_on_loopback, starts_on_loopback
 
+# under pytest-xdist (make test), the tests that start Ray run one after another in one worker
+pytestmark = pytest.mark.xdist_group("ray")
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "recipes" / "config"
 LOAD_TRAIN = f"""

@@ -16,6 +16,9 @@ from crail_torchrl.learner.checkpoint import (
     save_checkpoint,
 )
 
+# under pytest-xdist (make test) this file's tests share one worker, which builds the module's fixture once
+pytestmark = pytest.mark.xdist_group("resume")
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -10,6 +10,10 @@ from pathlib import Path
 
 import pytest
 
+# under pytest-xdist (make test) this file's tests share one worker, which builds the module's fixture once;
+# the one that starts Ray runs with the other tests that do, one after another
+pytestmark = pytest.mark.xdist_group("sweeps")
+
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ROOT / "recipes" / "train.py"
 TINY = [
@@ -73,6 +77,7 @@ def test_joblib_sweep_runs_two_at_a_time_and_a_rerun_finishes_only_what_is_missi
     assert mixture_returns(sweep_dir / RUNS[0]) == before  # nothing logged twice
 
 
+@pytest.mark.xdist_group("ray")
 def test_ray_sweep_on_a_local_loopback_instance(tmp_path, single_run):
     sweep_dir = tmp_path / "sweep"
     out = sweep(sweep_dir, "hydra/launcher=ray_local", "hydra.launcher.ray.init.num_cpus=2", cwd=tmp_path)
