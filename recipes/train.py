@@ -191,10 +191,10 @@ def validate_learner(cfg: DictConfig, device: torch.device) -> None:
     resolve_groups(module_approximators(cfg), learner_groups(cfg), key="learner.groups")
     if learner.mode == "async" and device.type != "cpu":
         raise ValueError(f"learner.mode=async runs on device=cpu only, got device={cfg.device!r}; use device=cpu.")
-    if learner.mode == "async" and learner.backend == "ray" and importlib.util.find_spec("ray") is None:
-        raise ValueError("learner.backend=ray needs ray, which is not installed: pip install -e '.[ray]', or use "
-                         "learner.backend=processes.")
     if learner.mode == "async" and learner.backend == "ray":
+        if importlib.util.find_spec("ray") is None:
+            raise ValueError("learner.backend=ray needs ray, which is not installed: pip install -e '.[ray]', or use "
+                             "learner.backend=processes.")
         try:
             keep_on_loopback(OmegaConf.to_container(learner.ray_init, resolve=True))
         except (ValueError, RuntimeError) as err:
@@ -908,14 +908,15 @@ def run(cfg: DictConfig) -> dict:
                         logger.log_scalar(f"learner/{name}/version", version, step=step)
                 for k, v in logs.items():
                     logger.log_scalar(k, sum(v) / len(v), step=step)
-                weights = data.get("mixture_weights", None)  # none during the random warm-up
-                weights = None if weights is None else weights.reshape(-1, len(modules)).mean(0)
-                for name, w in zip(modules, [] if weights is None else weights.tolist()):
-                    logger.log_scalar(f"weights/{name}", w, step=step)
-                if weights is not None:  # the V_i(x) of Eq. 2 behind those weights, mean over the batch's states
-                    values = crail.mixture.state_values(data.reshape(-1)).mean(0)
-                    for name, v in zip(modules, values.tolist()):
-                        logger.log_scalar(f"mixing_value/{name}", v, step=step)
+                # the mixing weights alpha_i(x) and the V_i(x) of Eq. 2 behind them, as the mixture acted, mean
+                # over the batch's states (none during the random warm-up)
+                means = {prefix: data.get(key).reshape(-1, len(modules)).mean(0) for key, prefix in
+                         ((crail.mixture.weights_key, "weights"), (crail.mixture.values_key, "mixing_value"))
+                         if key in data.keys()}
+                weights = means.get("weights")
+                for prefix, mean in means.items():
+                    for name, v in zip(modules, mean.tolist()):
+                        logger.log_scalar(f"{prefix}/{name}", v, step=step)
                 done = data["next", "done"].reshape(-1)
                 for ret in data["next", "episode_reward"].reshape(-1)[done].tolist():
                     logger.log_scalar("train/episode_return", ret, step=step)

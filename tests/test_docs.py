@@ -58,12 +58,13 @@ def script_help(*args: str) -> str:
     """``python <script> [<subcommand>] --help``; every script's texts come from one interpreter
     (tests/help_texts.py), which imports torch, torchrl and MuJoCo once for all of them."""
     if not _help_texts:
-        out = Path(tempfile.mkdtemp()) / "help.json"
         names = [str(p.relative_to(ROOT)) for p in SCRIPTS]
-        run = subprocess.run([sys.executable, str(ROOT / "tests" / "help_texts.py"), str(out), *names],
-                             capture_output=True, text=True, cwd=ROOT, timeout=600)
-        assert run.returncode == 0, f"tests/help_texts.py failed:\n{run.stderr[-2000:]}"
-        _help_texts.update(json.loads(out.read_text()))
+        with tempfile.TemporaryDirectory() as folder:
+            out = Path(folder) / "help.json"
+            run = subprocess.run([sys.executable, str(ROOT / "tests" / "help_texts.py"), str(out), *names],
+                                 capture_output=True, text=True, cwd=ROOT, timeout=600)
+            assert run.returncode == 0, f"tests/help_texts.py failed:\n{run.stderr[-2000:]}"
+            _help_texts.update(json.loads(out.read_text()))
     key = " ".join(args)
     assert key in _help_texts, f"{key} is not a script or subcommand with a --help: {sorted(_help_texts)}"
     text = _help_texts[key]

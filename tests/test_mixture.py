@@ -48,6 +48,7 @@ def test_log_density_equals_brute_force_sum():
     )
     torch.testing.assert_close(td["action_log_prob"].double(), density.log(), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(td["mixture_weights"], alpha.expand(64, 3))
+    torch.testing.assert_close(td["mixture_values"], torch.tensor([0.0, 1.0, 2.0]).expand(64, 3))  # the V_i behind them
     torch.testing.assert_close(mixture.log_prob(td, td["action"]), td["action_log_prob"])
     selected = torch.stack([a.log_density(td, td["action"]) for a in actors])[td["mixture_component"], torch.arange(64)]
     torch.testing.assert_close(td["selected_log_prob"], selected)

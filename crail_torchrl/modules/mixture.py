@@ -50,7 +50,8 @@ class MixtureActor(TensorDictModuleBase):
       under ``component_key``; add :meth:`make_tensordict_primer` to the env.
     - **Writes** ``"action"``; ``"action_log_prob"`` = log pi_bar(u|x) =
       ``logsumexp_i(log alpha_i + log pi_i(u|x))`` (Eq. 1, in log space);
-      ``weights_key`` (alpha, ``[*batch, M]``); ``component_key`` (the chosen
+      ``weights_key`` (alpha, ``[*batch, M]``); ``values_key`` (the V_i(x)
+      behind those weights, ``[*batch, M]``); ``component_key`` (the chosen
       index); ``"selected_log_prob"`` = log pi_selected(u|x), for CLIS's
       truncated ratio.
 
@@ -77,6 +78,7 @@ class MixtureActor(TensorDictModuleBase):
         value_key (str): what the value modules write. Defaults to ``"state_value"``.
         component_key (str): defaults to ``"mixture_component"``.
         weights_key (str): defaults to ``"mixture_weights"``.
+        values_key (str): defaults to ``"mixture_values"``.
 
     Examples:
         >>> import torch
@@ -105,6 +107,7 @@ class MixtureActor(TensorDictModuleBase):
         value_key: str = "state_value",
         component_key: str = "mixture_component",
         weights_key: str = "mixture_weights",
+        values_key: str = "mixture_values",
     ):
         super().__init__()
         actors, values = list(actors), list(values)
@@ -137,6 +140,7 @@ class MixtureActor(TensorDictModuleBase):
         self.value_key = value_key
         self.component_key = component_key
         self.weights_key = weights_key
+        self.values_key = values_key
         in_keys = []
         for m in actors + values:
             in_keys += [k for k in m.in_keys if k not in in_keys]
@@ -144,7 +148,8 @@ class MixtureActor(TensorDictModuleBase):
             in_keys += [k for k in ("is_init", component_key) if k not in in_keys]
         self.in_keys = in_keys
         state_keys = [k for a in actors for k in getattr(a, "state_out_keys", [])]
-        self.out_keys = ["action", "action_log_prob", "selected_log_prob", weights_key, component_key, *state_keys]
+        self.out_keys = ["action", "action_log_prob", "selected_log_prob", weights_key, values_key, component_key,
+                         *state_keys]
 
     @property
     def num_components(self) -> int:
@@ -206,7 +211,8 @@ class MixtureActor(TensorDictModuleBase):
         if self.check_inputs and not torch.compiler.is_compiling():  # a NaN state: named here, not in Categorical
             check_finite({k: tensordict.get(k, None) for k in self.in_keys}, type(self).__name__)
         explore = exploration_type() == ExplorationType.RANDOM
-        log_alpha = self.log_weights(tensordict)  # [*B, M]
+        values = self.state_values(tensordict)  # [*B, M]
+        log_alpha = torch.log_softmax(self.beta * values, dim=-1)  # Eq. 2, as log_weights
         if explore:
             choice = torch.distributions.Categorical(logits=log_alpha).sample()
         else:
@@ -226,6 +232,7 @@ class MixtureActor(TensorDictModuleBase):
         tensordict.set("action_log_prob", torch.logsumexp(log_alpha.movedim(-1, 0) + log_probs, dim=0))
         tensordict.set("selected_log_prob", log_probs.gather(0, choice.unsqueeze(0)).squeeze(0))
         tensordict.set(self.weights_key, log_alpha.exp())
+        tensordict.set(self.values_key, values)
         tensordict.set(self.component_key, choice)
         return tensordict
 
