@@ -47,7 +47,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 from torchrl.record.loggers import CSVLogger, get_logger  # noqa: E402
 
 from crail_torchrl.envs import make_env, resolve_task, scale_body_mass  # noqa: E402
-from crail_torchrl.learner import SEQUENCE_SAMPLERS, CRAIL, make_replay_buffers, parse_module, sample_sequences  # noqa: E402
+from crail_torchrl.learner import (  # noqa: E402
+    SEQUENCE_SAMPLERS, CRAIL, calibrate_values, make_replay_buffers, parse_module, returns_to_go, sample_sequences,
+    tail_horizon,
+)
 from crail_torchrl.learner.async_learners import BACKENDS, VERSION_KEY, AsyncLearners, resolve_groups  # noqa: E402
 from crail_torchrl.learner.checkpoint import (  # noqa: E402
     CheckpointError, buffer_state, checkpoint_info, find_checkpoint, load_buffer_state, load_checkpoint_files,
@@ -176,6 +179,21 @@ def validate(cfg: DictConfig) -> None:
     seconds = cfg.collector.get("max_seconds")
     if seconds is not None and (isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not seconds > 0):
         raise ValueError(f"collector.max_seconds must be null (no time budget) or a number > 0, got {seconds!r}.")
+    calibrate = cfg.agent.calibrate
+    for key in ("every_frames", "episodes"):
+        value, least = calibrate.get(key), 0 if key == "every_frames" else 1
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"agent.calibrate.{key} must be an integer >= {least}, got {value!r}.")
+    if calibrate["every_frames"] and cfg.eval.max_episode_steps < tail_horizon(cfg.agent.gamma, 0.01):
+        raise ValueError(
+            f"agent.calibrate.every_frames > 0 needs eval.max_episode_steps >= {tail_horizon(cfg.agent.gamma, 0.01)}, "
+            f"got {cfg.eval.max_episode_steps}: a calibration episode cut off earlier holds no return-to-go that "
+            f"gamma={cfg.agent.gamma} discounts to 1 %; raise eval.max_episode_steps or lower agent.gamma."
+        )
+    if calibrate["every_frames"] and cfg.learner.mode == "async":
+        raise ValueError("agent.calibrate.every_frames > 0 needs learner.mode=sync: the async workers keep their own "
+                         "copy of the mixture (their BC target), which would not see the offsets; set "
+                         "agent.calibrate.every_frames=0 or learner.mode=sync.")
     validate_learner(cfg, device)
 
 
@@ -561,12 +579,6 @@ def evaluate(policy, env, episodes: int, max_steps: int, exploration: Exploratio
     return mean_return(eval_rollouts(policy, env, episodes, max_steps, exploration, record))
 
 
-def discounted_return(reward: torch.Tensor, gamma: float) -> float:
-    """G_0 = sum_t gamma^t r_t of one episode's rewards (``[T]`` or ``[T, 1]``), the quantity V(x_0) estimates."""
-    reward = reward.reshape(-1).double()
-    return float((gamma ** torch.arange(reward.numel(), dtype=torch.float64) * reward).sum())
-
-
 def value_calibration(crail: CRAIL, rollouts: dict[str, list[TensorDictBase]], gamma: float) -> dict[str, dict]:
     """For every module: the mean over its evaluation episodes of its own mixing value V_i(x_0) at the first
     state (what Eq. 2 compares) and of the discounted return G_0 it then collected. A V_i far above G_0 is
@@ -577,7 +589,7 @@ def value_calibration(crail: CRAIL, rollouts: dict[str, list[TensorDictBase]], g
             continue
         first = torch.stack([td[0] for td in episodes])
         values = crail.mixture.state_values(first)[..., i]
-        g0 = [discounted_return(td["next", "reward"], gamma) for td in episodes]
+        g0 = [returns_to_go(td["next", "reward"], gamma)[0].item() for td in episodes]
         out[name] = {"value": values.mean().item(), "discounted_return": sum(g0) / len(g0)}
     return out
 
@@ -926,6 +938,16 @@ def run(cfg: DictConfig) -> dict:
                     logger.log_scalar("train/seconds", counters["seconds"], step=step)
                 fps, t_last = frames / (now - t_last), now
                 logger.log_scalar("train/fps", fps, step=step)
+                calibrate_every = cfg.agent.calibrate.every_frames
+                if calibrate_every and step >= learning_starts and step >= counters.get("next_calibration", calibrate_every):
+                    # b_i of Eq. 2: each module's measured optimism, set before the evaluation of the same step
+                    calibration = calibrate_values(crail, eval_env, cfg.agent.calibrate.episodes,
+                                                   cfg.eval.max_episode_steps, cfg.agent.gamma)
+                    for name, terms in calibration.items():
+                        for k, v in terms.items():
+                            logger.log_scalar(f"calibration/{name}/{k}", v, step=step)
+                    counters["next_calibration"] = (step // calibrate_every + 1) * calibrate_every
+                    t_last = time.perf_counter()  # calibration time is not training time
                 if step >= counters["next_eval"] and cfg.eval.episodes > 0:
                     with learners_paused(learners):
                         latest_eval, calibration = evaluate_all(crail, eval_env, cfg, videos, step)

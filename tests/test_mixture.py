@@ -170,3 +170,40 @@ def test_as_stepwise_shares_components_and_beta():
     assert view.beta == 2.0
     td = view(states(4))  # no is_init needed: it reselects at every step
     assert td["action"].shape == (4, ACT)
+
+
+def test_offsets_shift_eq_2_and_the_values_the_mixture_writes():
+    mixture = MixtureActor(*three_components(), beta=1.0, names=["a", "b", "c"])
+    td = states(5)
+    assert mixture.value_offsets.tolist() == [0.0, 0.0, 0.0]  # the paper's Eq. 2
+    mixture.set_value_offsets({"c": 3.0})
+    by_hand = torch.tensor([0.0, 1.0, -1.0]).exp()
+    by_hand = by_hand / by_hand.sum()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = mixture(td.clone())
+    torch.testing.assert_close(out["mixture_weights"], by_hand.expand(5, 3))
+    torch.testing.assert_close(out["mixture_values"], torch.tensor([0.0, 1.0, -1.0]).expand(5, 3))
+    assert (out["mixture_component"] == 1).all()  # b is now the top module
+    torch.testing.assert_close(mixture.log_weights(td).exp(), by_hand.expand(5, 3))
+    torch.testing.assert_close(mixture.state_values(td), torch.tensor([0.0, 1.0, 2.0]).expand(5, 3))  # V_i itself
+    episodic = MixtureActor(*three_components(), mode="episodic")
+    episodic.set_value_offsets([0.0, 0.0, 3.0])
+    torch.testing.assert_close(episodic.as_stepwise().log_weights(td).exp(), by_hand.expand(5, 3))  # the BC target's
+    mixture.set_value_offsets([1.0, 2.0, 3.0])
+    assert mixture.value_offsets.tolist() == [1.0, 2.0, 3.0]
+
+
+@pytest.mark.parametrize(
+    "offsets,message",
+    [
+        ({"d": 1.0}, r"value offsets for unknown components \['d'\]; the components are \['a', 'b', 'c'\]"),
+        ([1.0, 2.0], r"got 2 value offsets for 3 components \['a', 'b', 'c'\]"),
+        ({"b": float("nan")}, r"value offsets must be finite numbers, got \{'b': nan\}"),
+    ],
+)
+def test_bad_offsets_are_named_and_change_nothing(offsets, message):
+    mixture = MixtureActor(*three_components(), names=["a", "b", "c"])
+    mixture.set_value_offsets([0.5, 0.5, 0.5])
+    with pytest.raises(ValueError, match=message):
+        mixture.set_value_offsets(offsets)
+    assert mixture.value_offsets.tolist() == [0.5, 0.5, 0.5]

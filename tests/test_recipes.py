@@ -75,11 +75,6 @@ def test_every_configuration_runs_end_to_end(tmp_path, experiment, backend):
         assert "cpg" in names
 
 
-def test_discounted_return_by_hand():
-    assert train.discounted_return(torch.tensor([1.0, 2.0, 3.0]), 0.5) == 1.0 + 0.5 * 2.0 + 0.25 * 3.0
-    assert train.discounted_return(torch.tensor([[-2.0], [4.0]]), 0.99) == pytest.approx(-2.0 + 0.99 * 4.0)
-
-
 def test_value_calibration_compares_each_module_value_with_its_own_return(tmp_path):
     cfg = config(tmp_path, "experiment=crail")
     _, eval_env, crail, _, _ = train.build(cfg)
@@ -171,6 +166,9 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_p
         ("agent.bc_states=0", r"agent.bc_states must be null \(every state\) or a positive integer, got 0"),
         ("agent.sequence_sampler=episodes", "Unknown agent.sequence_sampler 'episodes'; valid samplers"),
         ("device=gpu", "Unknown device 'gpu'; valid devices: 'cpu', 'cuda'"),
+        ("agent.calibrate.every_frames=-1", "agent.calibrate.every_frames must be an integer >= 0, got -1"),
+        ("agent.calibrate.episodes=0", "agent.calibrate.episodes must be an integer >= 1, got 0"),
+        ("agent.calibrate.every_frames=20", r"needs eval.max_episode_steps >= 459, got 10: a calibration episode"),
         ("device=mps", "Unsupported device 'mps'; valid devices"),
         pytest.param("device=cuda", "device='cuda' but torch.cuda.is_available\\(\\) is False",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")),
@@ -181,6 +179,25 @@ def test_bad_overrides_fail_at_start_up(tmp_path, override, message):
     with pytest.raises(ValueError, match=message):
         train.run(config(run_dir, "experiment=single", override))
     assert not run_dir.exists()
+
+
+def test_calibrated_mixing_values_end_to_end(tmp_path):
+    """agent.calibrate: each module's bias logged at every calibration, kept as b_i of Eq. 2 in the checkpoint."""
+    cfg = config(tmp_path, "experiment=crail", "experiment.modules=[sac-rbf,dpg-nn]", "agent.calibrate.every_frames=20",
+                 "agent.gamma=0.5")
+    train.run(cfg)
+    last = {}
+    for name in ("sac_rbf", "dpg_nn"):
+        rows = scalar_rows(tmp_path, f"calibration/{name}/bias")
+        assert [s for s, _ in rows] == [20, 40] and all(math.isfinite(v) for _, v in rows)
+        assert [v for _, v in scalar_rows(tmp_path, f"calibration/{name}/steps")] == [4.0, 4.0]  # 10 - 7 + 1
+        last[name] = rows[-1][1]
+    _, _, crail, transitions, _ = train.build(cfg)
+    train.load_checkpoint(tmp_path, crail, transitions)
+    assert crail.mixture.value_offsets.tolist() == pytest.approx([last["sac_rbf"], last["dpg_nn"]], rel=1e-6)
+    with pytest.raises(ValueError, match="agent.calibrate.every_frames > 0 needs learner.mode=sync"):
+        train.run(config(tmp_path / "async", "experiment=crail", "agent.calibrate.every_frames=20", "agent.gamma=0.5",
+                         "learner.mode=async"))
 
 
 def test_warns_when_sequence_modules_never_train(tmp_path, capsys):

@@ -2,6 +2,7 @@
 loop, or asynchronously: :class:`AsyncLearners`)."""
 from crail_torchrl.learner.acting import ActingPolicy
 from crail_torchrl.learner.async_learners import VERSION_KEY, AsyncLearners, LearnerError
+from crail_torchrl.learner.calibration import calibrate_values, returns_to_go, tail_horizon
 from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, CheckedReplayBuffer, make_replay_buffers, sample_sequences
 from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, grad_clips, parse_module, step_size, step_sizes
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
@@ -22,11 +23,14 @@ __all__ = [
     "PAPER_MODULES",
     "SEQUENCE_SAMPLERS",
     "VERSION_KEY",
+    "calibrate_values",
     "grad_clips",
     "make_mixture",
     "make_replay_buffers",
     "parse_module",
+    "returns_to_go",
     "sample_sequences",
     "step_size",
     "step_sizes",
+    "tail_horizon",
 ]

@@ -494,7 +494,8 @@ class CRAIL:
 
     # --------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        return {"modules": {n: m.state_dict() for n, m in self.modules.items()}, "beta": self.mixture.beta}
+        return {"modules": {n: m.state_dict() for n, m in self.modules.items()}, "beta": self.mixture.beta,
+                "value_offsets": dict(zip(self.mixture.names, self.mixture.value_offsets.tolist()))}
 
     def load_state_dict(self, state: dict) -> None:
         names = sorted(state.get("modules", {}))
@@ -503,3 +504,5 @@ class CRAIL:
         for n, m in self.modules.items():
             m.load_state_dict(state["modules"][n])
         self.mixture.beta = state["beta"]
+        # b of Eq. 2; a checkpoint written before the offsets existed holds none: the paper's zeros
+        self.mixture.set_value_offsets(state.get("value_offsets", [0.0] * self.mixture.num_components))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import math
 from typing import Sequence
 
 import torch
@@ -37,8 +38,12 @@ def _describe(spec: TensorSpec) -> str:
 class MixtureActor(TensorDictModuleBase):
     r"""Acts with pi_bar(u|x) = sum_i alpha(i|x) pi_i(u|x), alpha = softmax(beta V_i(x)).
 
-    - **Weights** (Eq. 2): ``alpha(.|x) = softmax(beta * V(x))`` over the M
-      components, ``V_i`` read from each component's value module.
+    - **Weights** (Eq. 2): ``alpha(.|x) = softmax(beta * (V(x) - b))`` over
+      the M components, ``V_i`` read from each component's value module and
+      ``b_i`` its entry of the buffer ``value_offsets`` (zeros, the paper's
+      Eq. 2, unless set: :meth:`set_value_offsets`, for example by
+      :func:`~crail_torchrl.learner.calibrate_values` with each module's
+      measured optimism).
     - **Acting.** Under ``ExplorationType.RANDOM`` (a ``Collector``'s
       default) it samples a component ``i ~ alpha(.|x)`` and then
       ``u ~ pi_i(.|x)``. Otherwise it takes the most probable component and
@@ -50,8 +55,8 @@ class MixtureActor(TensorDictModuleBase):
       under ``component_key``; add :meth:`make_tensordict_primer` to the env.
     - **Writes** ``"action"``; ``"action_log_prob"`` = log pi_bar(u|x) =
       ``logsumexp_i(log alpha_i + log pi_i(u|x))`` (Eq. 1, in log space);
-      ``weights_key`` (alpha, ``[*batch, M]``); ``values_key`` (the V_i(x)
-      behind those weights, ``[*batch, M]``); ``component_key`` (the chosen
+      ``weights_key`` (alpha, ``[*batch, M]``); ``values_key`` (the
+      V_i(x) - b_i behind those weights, ``[*batch, M]``); ``component_key`` (the chosen
       index); ``"selected_log_prob"`` = log pi_selected(u|x), for CLIS's
       truncated ratio.
 
@@ -147,6 +152,7 @@ class MixtureActor(TensorDictModuleBase):
         if mode == "episodic":
             in_keys += [k for k in ("is_init", component_key) if k not in in_keys]
         self.in_keys = in_keys
+        self.register_buffer("value_offsets", torch.zeros(len(actors)))  # b_i, subtracted from V_i in Eq. 2
         state_keys = [k for a in actors for k in getattr(a, "state_out_keys", [])]
         self.out_keys = ["action", "action_log_prob", "selected_log_prob", weights_key, values_key, component_key,
                          *state_keys]
@@ -179,16 +185,44 @@ class MixtureActor(TensorDictModuleBase):
 
     @torch.no_grad()
     def state_values(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """V_i(x) for every component, shape ``[*batch, M]``."""
+        """V_i(x) for every component, as its value module computes it, shape ``[*batch, M]``."""
         out = []
         for value in self.values:
             td = value(tensordict.select(*value.in_keys, strict=False))
             out.append(td.get(self.value_key).reshape(tensordict.batch_size))
         return torch.stack(out, -1)
 
+    def mixing_values(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """V_i(x) - b_i, what Eq. 2 compares, shape ``[*batch, M]`` (``b = value_offsets``)."""
+        values = self.state_values(tensordict)
+        return values - self.value_offsets.to(values)
+
+    def set_value_offsets(self, offsets: "dict[str, float] | Sequence[float] | torch.Tensor") -> None:
+        """Sets b of Eq. 2, ``alpha = softmax(beta * (V(x) - b))``: one finite number per component, a sequence in
+        component order or a mapping name -> offset (components it leaves out keep theirs). Zeros are the
+        paper's Eq. 2."""
+        new = self.value_offsets.detach().clone()
+        if isinstance(offsets, dict):
+            unknown = sorted(set(offsets) - set(self.names))
+            if unknown:
+                raise ValueError(f"value offsets for unknown components {unknown}; the components are {self.names}.")
+            for name, b in offsets.items():
+                new[self.names.index(name)] = float(b)
+        else:
+            given = torch.as_tensor(offsets, dtype=new.dtype).reshape(-1)
+            if given.numel() != new.numel():
+                raise ValueError(
+                    f"got {given.numel()} value offsets for {new.numel()} components {self.names}; give one each."
+                )
+            new = given.to(new.device)
+        bad = [(name, b) for name, b in zip(self.names, new.tolist()) if not math.isfinite(b)]
+        if bad:
+            raise ValueError(f"value offsets must be finite numbers, got {dict(bad)}.")
+        self.value_offsets.copy_(new)
+
     def log_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """log alpha(i|x) = log_softmax(beta * V(x)) (Eq. 2), shape ``[*batch, M]``."""
-        return torch.log_softmax(self.beta * self.state_values(tensordict), dim=-1)
+        """log alpha(i|x) = log_softmax(beta * (V(x) - b)) (Eq. 2), shape ``[*batch, M]``."""
+        return torch.log_softmax(self.beta * self.mixing_values(tensordict), dim=-1)
 
     @torch.no_grad()
     def components_params(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -211,7 +245,7 @@ class MixtureActor(TensorDictModuleBase):
         if self.check_inputs and not torch.compiler.is_compiling():  # a NaN state: named here, not in Categorical
             check_finite({k: tensordict.get(k, None) for k in self.in_keys}, type(self).__name__)
         explore = exploration_type() == ExplorationType.RANDOM
-        values = self.state_values(tensordict)  # [*B, M]
+        values = self.mixing_values(tensordict)  # [*B, M]
         log_alpha = torch.log_softmax(self.beta * values, dim=-1)  # Eq. 2, as log_weights
         if explore:
             choice = torch.distributions.Categorical(logits=log_alpha).sample()

@@ -46,6 +46,9 @@ agent:
   num_qvalue_nets: 1         # the paper's SAC has one Q network (sac2 modules always have two)
   mixing_value: soft         # V_i of SAC modules in Eq. 2: soft (the paper's) | no_entropy (soft V less
                              # alpha * H / (1 - gamma); over-corrects early in training: docs/losses.md)
+  calibrate:                 # calibrated mixing values (docs/learner.md): every every_frames frames, each module acts
+    every_frames: 0          # alone for `episodes` episodes on the evaluation env, and its bias b_i, the mean of
+    episodes: 1              # V_i(x_t) - G_t over them, is subtracted from its V_i in Eq. 2; 0: never (the paper's Eq. 2)
   weighting: per_decision_self_normalized  # REINFORCE importance weights (docs/losses.md): per-decision
                              # (each reward by the ratio up to its step) or per sequence (Eq. 4, the paper's),
                              # x multiple | truncated | self_normalized
