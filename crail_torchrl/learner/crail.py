@@ -309,7 +309,7 @@ class CRAIL:
             beta=beta,
             mode=mode,
             names=[m.name for m in learning],
-        )
+        ).to(device)  # its own state is the offsets b of Eq. 2; the components were moved with their losses
         bc_target = mixture.as_stepwise()
         for m in learning:
             if m.algorithm != "fixed":
