@@ -181,20 +181,23 @@ def test_bad_overrides_fail_at_start_up(tmp_path, override, message):
     assert not run_dir.exists()
 
 
-def test_calibrated_mixing_values_end_to_end(tmp_path):
-    """agent.calibrate: each module's bias logged at every calibration, kept as b_i of Eq. 2 in the checkpoint."""
-    cfg = config(tmp_path, "experiment=crail", "experiment.modules=[sac-rbf,dpg-nn]", "agent.calibrate.every_frames=20",
-                 "agent.gamma=0.5")
+@pytest.mark.parametrize("experiment", ["crail", "cpg"])
+def test_calibrated_mixing_values_end_to_end(tmp_path, experiment):
+    """agent.calibrate: each module's bias logged at every calibration, kept as b_i of Eq. 2 in the checkpoint;
+    also in episodic mode with a stateful fixed controller (the CPG)."""
+    modules = ["experiment.modules=[sac-rbf,dpg-nn]"] if experiment == "crail" else []
+    cfg = config(tmp_path, f"experiment={experiment}", *modules, "agent.calibrate.every_frames=20", "agent.gamma=0.5")
     train.run(cfg)
+    names = json.loads((tmp_path / "run.json").read_text())["modules"]
     last = {}
-    for name in ("sac_rbf", "dpg_nn"):
+    for name in names:
         rows = scalar_rows(tmp_path, f"calibration/{name}/bias")
         assert [s for s, _ in rows] == [20, 40] and all(math.isfinite(v) for _, v in rows)
         assert [v for _, v in scalar_rows(tmp_path, f"calibration/{name}/steps")] == [4.0, 4.0]  # 10 - 7 + 1
         last[name] = rows[-1][1]
     _, _, crail, transitions, _ = train.build(cfg)
     train.load_checkpoint(tmp_path, crail, transitions)
-    assert crail.mixture.value_offsets.tolist() == pytest.approx([last["sac_rbf"], last["dpg_nn"]], rel=1e-6)
+    assert crail.mixture.value_offsets.tolist() == pytest.approx([last[n] for n in names], rel=1e-6)
     with pytest.raises(ValueError, match="agent.calibrate.every_frames > 0 needs learner.mode=sync"):
         train.run(config(tmp_path / "async", "experiment=crail", "agent.calibrate.every_frames=20", "agent.gamma=0.5",
                          "learner.mode=async"))
