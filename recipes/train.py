@@ -184,9 +184,10 @@ def validate(cfg: DictConfig) -> None:
         value, least = calibrate.get(key), 0 if key == "every_frames" else 1
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise ValueError(f"agent.calibrate.{key} must be an integer >= {least}, got {value!r}.")
-    if calibrate["every_frames"] and cfg.eval.max_episode_steps < tail_horizon(cfg.agent.gamma, 0.01):
+    horizon = tail_horizon(cfg.agent.gamma) if calibrate["every_frames"] else 0  # the calibration's own cut-off
+    if cfg.eval.max_episode_steps < horizon:
         raise ValueError(
-            f"agent.calibrate.every_frames > 0 needs eval.max_episode_steps >= {tail_horizon(cfg.agent.gamma, 0.01)}, "
+            f"agent.calibrate.every_frames > 0 needs eval.max_episode_steps >= {horizon}, "
             f"got {cfg.eval.max_episode_steps}: a calibration episode cut off earlier holds no return-to-go that "
             f"gamma={cfg.agent.gamma} discounts to 1 %; raise eval.max_episode_steps or lower agent.gamma."
         )

@@ -11,7 +11,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 if TYPE_CHECKING:
     from crail_torchrl.learner.crail import CRAIL
 
-__all__ = ["calibrate_values", "returns_to_go", "tail_horizon", "value_bias"]
+__all__ = ["TAIL_TOLERANCE", "calibrate_values", "returns_to_go", "tail_horizon", "value_bias"]
+
+# the weight gamma^H of the discounted sum that a return-to-go cut off H steps after t may miss
+TAIL_TOLERANCE = 0.01
 
 
 def returns_to_go(reward: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -31,7 +34,7 @@ def returns_to_go(reward: torch.Tensor, gamma: float) -> torch.Tensor:
     return out
 
 
-def tail_horizon(gamma: float, tolerance: float) -> int:
+def tail_horizon(gamma: float, tolerance: float = TAIL_TOLERANCE) -> int:
     """The smallest H with gamma^H <= tolerance: a return-to-go cut off H steps after t misses at most that
     fraction of the discounted sum's weight (459 steps for gamma 0.99 and tolerance 0.01)."""
     if not 0.0 < tolerance < 1.0:
@@ -73,7 +76,7 @@ def _exploration(algorithm: str) -> ExplorationType:
 
 @torch.no_grad()
 def calibrate_values(crail: "CRAIL", env, episodes: int = 1, max_steps: int = 1000, gamma: float = 0.99,
-                     tolerance: float = 0.01) -> dict[str, dict[str, float]]:
+                     tolerance: float = TAIL_TOLERANCE) -> dict[str, dict[str, float]]:
     """Measures every module's optimism and sets it as its offset b_i of Eq. 2.
 
     Each module acts alone for ``episodes`` episodes of at most ``max_steps``
