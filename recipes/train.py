@@ -26,6 +26,7 @@ import os
 import time
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 # a sweep on hydra's Ray launcher (docs/scale.md) sends no usage statistics
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -112,7 +113,7 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"compile must be true or false, got {cfg.compile!r}.")
     if cfg.eval.episodes < 0:
         raise ValueError(f"eval.episodes must be >= 0, got {cfg.eval.episodes!r}.")
-    for key in ("eval.video", "eval.video_modules"):
+    for key in ("eval.stochastic_modules", "eval.video", "eval.video_modules"):
         if not isinstance(OmegaConf.select(cfg, key), bool):
             raise ValueError(f"{key} must be true or false, got {OmegaConf.select(cfg, key)!r}.")
     for key in ("eval.video_width", "eval.video_height"):
@@ -609,8 +610,9 @@ def evaluate_all(crail: CRAIL, env, cfg: DictConfig, videos: EvalVideos | None =
                  step: int = 0) -> tuple[dict[str, float], dict[str, dict]]:
     """The mean returns of every module alone (greedy), the mixture greedy (``mixture``: the top-weighted
     module's mean action) and the mixture stochastic (``mixture_stochastic``: pi_bar itself), and every
-    module's ``value_calibration``. With ``videos``, the first episode of the mixture (and of every module,
-    ``eval.video_modules``) is recorded."""
+    module's ``value_calibration``. With ``eval.stochastic_modules``, also every module alone acting with
+    its stochastic policy (``<module>/stochastic``), the policy that pi_bar samples. With ``videos``, the
+    first episode of the mixture (and of every module, ``eval.video_modules``) is recorded."""
     n, steps = cfg.eval.episodes, cfg.eval.max_episode_steps
     single = len(crail.modules) == 1  # one module: the greedy mixture is that module, evaluated here
     def record(name):
@@ -621,13 +623,18 @@ def evaluate_all(crail: CRAIL, env, cfg: DictConfig, videos: EvalVideos | None =
     out = {name: mean_return(eps) for name, eps in episodes.items()}
     out["mixture"] = next(iter(out.values())) if single else evaluate(crail.mixture, env, n, steps, record=record("mixture"))
     out["mixture_stochastic"] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM)
+    if cfg.eval.stochastic_modules:
+        for name, m in crail.modules.items():
+            out[f"{name}/stochastic"] = evaluate(m.actor, env, n, steps, ExplorationType.RANDOM)
     return out, value_calibration(crail, episodes, cfg.agent.gamma)
 
 
 def log_evaluation(logger: RunLogger, returns: dict[str, float], calibration: dict[str, dict], step: int) -> None:
-    """``eval/<policy>/return`` for every policy, ``eval/<module>/value`` and ``eval/<module>/discounted_return``."""
+    """``eval/<policy>/return`` for every policy (``eval/<module>/return_stochastic`` for a module's
+    stochastic policy), ``eval/<module>/value`` and ``eval/<module>/discounted_return``."""
     for name, ret in returns.items():
-        logger.log_scalar(f"eval/{name}/return", ret, step=step)
+        policy, _, kind = name.partition("/")
+        logger.log_scalar(f"eval/{policy}/return_{kind}" if kind else f"eval/{name}/return", ret, step=step)
     for name, terms in calibration.items():
         for k, v in terms.items():
             logger.log_scalar(f"eval/{name}/{k}", v, step=step)
@@ -695,6 +702,36 @@ def save_checkpoint(run_dir: Path, crail: CRAIL, transitions, counters: dict, la
 def load_checkpoint(run_dir: Path, crail: CRAIL, transitions) -> dict:
     """Restores the learner, the buffer and the counters; a bad checkpoint is an error that deletes nothing."""
     return _load_checkpoint(run_dir, crail, transitions)[0]
+
+
+class LoadedRun(NamedTuple):
+    """A run folder restored by :func:`load_run`."""
+    cfg: DictConfig
+    crail: CRAIL
+    eval_env: object  # a new copy of the run's evaluation env, seeded as the run's
+    transitions: object  # its replay buffer
+    frames: int  # the frames the checkpoint had collected
+
+
+def load_run(run_dir: str | Path) -> LoadedRun:
+    """A finished or interrupted run folder: its ``config.yaml`` (keys added to recipes/config/ since then
+    take their defaults), and its learner and buffer restored from ``checkpoint/``."""
+    from hydra import compose, initialize_config_dir
+
+    run_dir = Path(run_dir)
+    saved = run_dir / "config.yaml"
+    if not saved.is_file():
+        raise FileNotFoundError(f"{run_dir} holds no config.yaml: not a run folder of recipes/train.py.")
+    old = OmegaConf.load(saved)
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[f"experiment={old.experiment.name}"])
+    cfg = OmegaConf.merge(cfg, old)  # the saved values; keys added since keep their defaults
+    cfg.run_dir = str(run_dir)
+    torch.manual_seed(cfg.seed)
+    env, eval_env, crail, transitions, _ = build(cfg)
+    env.close()
+    counters = load_checkpoint(run_dir, crail, transitions)
+    return LoadedRun(cfg, crail, eval_env, transitions, int(counters["frames"]))
 
 
 def _load_checkpoint(run_dir: Path, crail: CRAIL, transitions) -> tuple[dict, dict]:
@@ -975,7 +1012,7 @@ def run(cfg: DictConfig) -> dict:
         log_evaluation(logger, latest_eval, calibration, counters["frames"])
         counters["last_eval"] = counters["frames"]
     save_checkpoint(run_dir, crail, transitions, counters, latest_eval)
-    weights = _final_weights(crail, transitions)
+    weights = final_weights(crail, transitions)
     print_table(latest_eval, weights, modules, {n: m.num_updates for n, m in crail.modules.items()})
     baselines = {}
     if cfg.eval.episodes > 0:  # beside the table and in the figures (not in the logs: a rerun recomputes them)
@@ -1009,7 +1046,8 @@ def _postfix(fps, latest_eval, modules, weights) -> str:
 
 
 @torch.no_grad()
-def _final_weights(crail: CRAIL, transitions) -> dict[str, float]:
+def final_weights(crail: CRAIL, transitions) -> dict[str, float]:
+    """The mean mixing weight of every module over one batch of replay states (nothing for an empty buffer)."""
     if len(transitions) == 0:
         return {}
     sample = transitions.sample()
@@ -1019,12 +1057,16 @@ def _final_weights(crail: CRAIL, transitions) -> dict[str, float]:
 
 def print_table(evals: dict, weights: dict, modules: list[str], updates: dict | None = None) -> None:
     updates = updates or {}
-    print(f"\n{'module':<22}{'eval return':>14}{'mixing weight':>16}{'updates':>10}")
+    stochastic = any(f"{name}/stochastic" in evals for name in modules)  # eval.stochastic_modules
+    column = f"{'stochastic':>14}" if stochastic else ""
+    print(f"\n{'module':<22}{'eval return':>14}{column}{'mixing weight':>16}{'updates':>10}")
     labels = {"mixture": "mixture (greedy)", "mixture_stochastic": "mixture (stochastic)"}
     for name in modules + ["mixture", "mixture_stochastic"]:
         ret = f"{evals[name]:.1f}" if name in evals else "-"
+        alone = evals.get(f"{name}/stochastic")
+        column = f"{alone:>14.1f}" if alone is not None else (f"{'-':>14}" if stochastic else "")
         w = f"{weights[name]:.3f}" if name in weights else ("1.000" if name in labels else "-")
-        print(f"{labels.get(name, name):<22}{ret:>14}{w:>16}{updates.get(name, '-'):>10}")
+        print(f"{labels.get(name, name):<22}{ret:>14}{column}{w:>16}{updates.get(name, '-'):>10}")
 
 
 def make_figures(run_dir: Path) -> list[str]:

@@ -15,9 +15,6 @@ import argparse
 import importlib.util
 from pathlib import Path
 
-import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType
 
 from crail_torchrl.record import MujocoRenderer, annotate_modules, record_episode, video_fps, write_video
@@ -25,29 +22,12 @@ from crail_torchrl.record import MujocoRenderer, annotate_modules, record_episod
 RECIPES = Path(__file__).resolve().parent
 
 
-def _train():
+def load_run(run_dir: Path):
+    """The run restored from its checkpoint, by recipes/train.py's ``load_run``."""
     spec = importlib.util.spec_from_file_location("crail_train_for_video", RECIPES / "train.py")
     train = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(train)
-    return train
-
-
-def load_run(run_dir: Path):
-    """``(train, cfg, crail, eval_env)``: the run's configuration and learner, restored from its checkpoint."""
-    saved = run_dir / "config.yaml"
-    if not saved.is_file():
-        raise FileNotFoundError(f"{run_dir} holds no config.yaml: not a run folder of recipes/train.py.")
-    train = _train()
-    old = OmegaConf.load(saved)
-    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
-        cfg = compose("config", overrides=[f"experiment={old.experiment.name}"])
-    cfg = OmegaConf.merge(cfg, old)  # the saved values; keys added since keep their defaults
-    cfg.run_dir = str(run_dir)
-    torch.manual_seed(cfg.seed)
-    env, eval_env, crail, transitions, _ = train.build(cfg)
-    env.close()
-    train.load_checkpoint(run_dir, crail, transitions)
-    return train, cfg, crail, eval_env
+    return train.load_run(run_dir)
 
 
 def main(argv=None) -> Path:
@@ -62,7 +42,8 @@ def main(argv=None) -> Path:
     p.add_argument("--height", type=int, default=192, help="frame height, even (default: 192)")
     p.add_argument("--fps", type=float, default=None, help="frames per second (default: real time)")
     args = p.parse_args(argv)
-    _, cfg, crail, env = load_run(args.run_dir)
+    run = load_run(args.run_dir)
+    cfg, crail, env = run.cfg, run.crail, run.eval_env
     modules = list(crail.modules)
     policies = ["mixture", "mixture_stochastic", *modules]
     if args.policy not in policies:

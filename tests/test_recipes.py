@@ -166,6 +166,7 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_p
         ("agent.bc_states=0", r"agent.bc_states must be null \(every state\) or a positive integer, got 0"),
         ("agent.sequence_sampler=episodes", "Unknown agent.sequence_sampler 'episodes'; valid samplers"),
         ("device=gpu", "Unknown device 'gpu'; valid devices: 'cpu', 'cuda'"),
+        ("eval.stochastic_modules=yes", "eval.stochastic_modules must be true or false, got 'yes'"),
         ("agent.calibrate.every_frames=-1", "agent.calibrate.every_frames must be an integer >= 0, got -1"),
         ("agent.calibrate.episodes=0", "agent.calibrate.episodes must be an integer >= 1, got 0"),
         ("agent.calibrate.every_frames=20", r"needs eval.max_episode_steps >= 459, got 10: a calibration episode"),

@@ -96,6 +96,8 @@ eval:
   episodes: 1                # episodes per evaluation (10 in the paper and the experiment configs'
                              # documented commands; the short main job uses fewer)
   max_episode_steps: 1000
+  stochastic_modules: false  # also every module alone with its stochastic policy (eval/<module>/return_stochastic),
+                             # the counterpart of the stochastic mixture; doubles the modules' evaluation time
   video: false               # a video of the first episode of every evaluation of the mixture (greedy), with the
                              # module acting at each step: run_dir/videos/mixture_<frame>.mp4, also sent to the
                              # logger (needs an OpenGL backend: MUJOCO_GL=egl or osmesa headless; docs/recipes.md)

@@ -1,0 +1,92 @@
+"""Every policy of trained runs, greedy and stochastic, from their checkpoints.
+
+    python recipes/evaluate.py runs/calibrated/crail_HalfCheetah-v5_gymnasium_s0 --episodes 10
+    python recipes/evaluate.py runs/mixture/* --episodes 10 --csv docs/mixture/final_eval.csv
+
+For each run folder it restores the checkpoint (as recipes/video.py does) and
+evaluates, on a new copy of the run's evaluation env, every module alone and
+the mixture, each with its greedy policy and with its stochastic one: the
+stochastic mixture is pi_bar, which samples module i with weight w_i and then
+acts with module i's stochastic policy, so its counterpart among the modules
+is their stochastic policies, not their greedy ones. It also gives the mean
+mixing weight over replay states. The recipe's ``evaluate_all`` does the work,
+with ``eval.stochastic_modules=true``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib.util
+from pathlib import Path
+
+from omegaconf import open_dict
+
+RECIPES = Path(__file__).resolve().parent
+CSV_COLUMNS = ["run", "label", "task_id", "seed", "frames", "episodes", "policy", "greedy", "stochastic", "weight"]
+
+
+def _train():
+    spec = importlib.util.spec_from_file_location("crail_train_for_evaluate", RECIPES / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    return train
+
+
+def evaluate_run(train, run_dir: Path, episodes: int) -> list[dict]:
+    """One row per policy (every module, then ``mixture``) of the run in ``run_dir``."""
+    run = train.load_run(run_dir)
+    with open_dict(run.cfg):
+        run.cfg.eval.episodes, run.cfg.eval.stochastic_modules = episodes, True
+    returns, _ = train.evaluate_all(run.crail, run.eval_env, run.cfg)
+    weights = train.final_weights(run.crail, run.transitions)
+    run.eval_env.close()
+    common = {"run": str(run_dir), "label": run.cfg.experiment.name, "task_id": run.cfg.env.task,
+              "seed": run.cfg.seed, "frames": run.frames, "episodes": episodes}
+    rows = [{**common, "policy": name, "greedy": returns[name], "stochastic": returns[f"{name}/stochastic"],
+             "weight": weights.get(name, float("nan"))} for name in run.crail.modules]
+    rows.append({**common, "policy": "mixture", "greedy": returns["mixture"],
+                 "stochastic": returns["mixture_stochastic"], "weight": 1.0})
+    return rows
+
+
+def print_rows(rows: list[dict]) -> None:
+    first = rows[0]
+    print(f"\n{first['run']}: {first['label']} on {first['task_id']}, seed {first['seed']}, "
+          f"{first['frames']} frames, {first['episodes']} episodes per policy")
+    print(f"{'policy':<22}{'greedy':>12}{'stochastic':>12}{'weight':>10}")
+    for r in rows:
+        print(f"{r['policy']:<22}{r['greedy']:>12.1f}{r['stochastic']:>12.1f}{r['weight']:>10.3f}")
+    best = max(rows[:-1], key=lambda r: r["greedy"]), max(rows[:-1], key=lambda r: r["stochastic"])
+    mix = rows[-1]
+    print(f"best module greedy {best[0]['policy']} {best[0]['greedy']:.1f} (mixture {mix['greedy']:.1f}), "
+          f"stochastic {best[1]['policy']} {best[1]['stochastic']:.1f} (mixture {mix['stochastic']:.1f})")
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("run_dirs", type=Path, nargs="+", help="run folders of recipes/train.py, with checkpoint/")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per policy and mode (default: 10, the paper's)")
+    p.add_argument("--csv", type=Path, default=None, help=f"also write the rows here: {', '.join(CSV_COLUMNS)}")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes must be >= 1, got {args.episodes}.")
+    missing = [str(d) for d in args.run_dirs if not (d / "checkpoint").is_dir()]
+    if missing:
+        raise SystemExit(f"no checkpoint/ in {missing}: evaluate.py needs run folders that saved a checkpoint.")
+    train, rows = _train(), []
+    for run_dir in args.run_dirs:
+        run_rows = evaluate_run(train, run_dir, args.episodes)
+        print_rows(run_rows)
+        rows += run_rows
+    if args.csv is not None:
+        args.csv.parent.mkdir(parents=True, exist_ok=True)
+        with args.csv.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+            writer.writeheader()
+            writer.writerows(rows)
+        print(f"wrote {args.csv}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

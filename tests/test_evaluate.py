@@ -1,0 +1,63 @@
+"""recipes/evaluate.py and eval.stochastic_modules: every policy of a trained run, greedy and stochastic."""
+import csv
+import importlib.util
+import math
+
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from test_recipes import RECIPES, config, scalar_rows, train  # the recipe and its tiny budgets
+
+spec = importlib.util.spec_from_file_location("crail_evaluate", RECIPES / "evaluate.py")
+evaluate = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(evaluate)
+
+CPG = ["reinforce_base", "reinforce_wide", "reinforce_deep", "cpg"]  # the cpg experiment's modules
+
+
+def test_the_recipe_logs_every_module_stochastic_beside_greedy(tmp_path):
+    result = train.run(config(tmp_path, "experiment=cpg", "eval.stochastic_modules=true"))
+    assert set(result["eval"]) == {*CPG, *(f"{n}/stochastic" for n in CPG), "mixture", "mixture_stochastic"}
+    for name in CPG:
+        assert [s for s, _ in scalar_rows(tmp_path, f"eval/{name}/return")] == [20, 40]
+        rows = scalar_rows(tmp_path, f"eval/{name}/return_stochastic")
+        assert [s for s, _ in rows] == [20, 40] and all(math.isfinite(v) for _, v in rows)
+        assert rows[-1][1] == pytest.approx(result["eval"][f"{name}/stochastic"])
+
+
+def test_evaluate_restores_the_run_and_scores_every_policy_both_ways(tmp_path):
+    run_dir = tmp_path / "run"
+    train.run(config(run_dir, "experiment=cpg"))
+    rows = evaluate.main([str(run_dir), "--episodes", "2", "--csv", str(tmp_path / "eval.csv")])
+    assert [r["policy"] for r in rows] == [*CPG, "mixture"]
+    assert all(r["frames"] == 40 and r["episodes"] == 2 and r["seed"] == 0 for r in rows)
+    assert sum(r["weight"] for r in rows[:-1]) == pytest.approx(1.0, abs=1e-5)
+    # the first policy evaluated, by hand: the restored module acting greedily on a new copy of the run's
+    # evaluation env, two episodes of at most eval.max_episode_steps = 10 steps, rewards summed and averaged
+    run = train.load_run(run_dir)
+    actor, returns = run.crail.modules[CPG[0]].actor, []
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for _ in range(2):
+            td, total = run.eval_env.reset(), 0.0
+            for _ in range(10):
+                td = run.eval_env.step(actor(td))
+                total += td["next", "reward"].item()
+                if td["next", "done"].item():
+                    break
+                td = td["next"]
+            returns.append(total)
+    assert rows[0]["greedy"] == pytest.approx(sum(returns) / 2, rel=1e-5)
+    # a REINFORCE module's stochastic policy samples around its mean: another return
+    assert rows[0]["stochastic"] != pytest.approx(rows[0]["greedy"], rel=1e-6)
+    with open(tmp_path / "eval.csv", newline="") as f:
+        written = list(csv.DictReader(f))
+    assert [w["policy"] for w in written] == [r["policy"] for r in rows]
+    assert float(written[-1]["stochastic"]) == pytest.approx(rows[-1]["stochastic"])
+
+
+def test_evaluate_refuses_folders_without_a_checkpoint_and_bad_episode_counts(tmp_path):
+    with pytest.raises(SystemExit, match=r"no checkpoint/ in \['.*nowhere'\]"):
+        evaluate.main([str(tmp_path / "nowhere")])
+    with pytest.raises(SystemExit, match="--episodes must be >= 1, got 0"):
+        evaluate.main([str(tmp_path), "--episodes", "0"])
