@@ -727,6 +727,7 @@ def load_run(run_dir: str | Path) -> LoadedRun:
         cfg = compose("config", overrides=[f"experiment={old.experiment.name}"])
     cfg = OmegaConf.merge(cfg, old)  # the saved values; keys added since keep their defaults
     cfg.run_dir = str(run_dir)
+    torch.set_num_threads(cfg.threads)  # as the run had: `threads=1` beside other runs
     torch.manual_seed(cfg.seed)
     env, eval_env, crail, transitions, _ = build(cfg)
     env.close()
