@@ -704,6 +704,14 @@ def load_checkpoint(run_dir: Path, crail: CRAIL, transitions) -> dict:
     return _load_checkpoint(run_dir, crail, transitions)[0]
 
 
+def set_torch_options(cfg: DictConfig) -> None:
+    """The process-wide torch settings of a run: ``threads`` intra-op threads, and denormals flushed to 0."""
+    torch.set_num_threads(cfg.threads)
+    # Tiny importance weights make tiny gradients; denormal floats slow CPU
+    # matmuls several-fold (REINFORCE x NN: 53 -> 17 ms an update, docs/results.md).
+    torch.set_flush_denormal(True)
+
+
 class LoadedRun(NamedTuple):
     """A run folder restored by :func:`load_run`."""
     cfg: DictConfig
@@ -727,7 +735,7 @@ def load_run(run_dir: str | Path) -> LoadedRun:
         cfg = compose("config", overrides=[f"experiment={old.experiment.name}"])
     cfg = OmegaConf.merge(cfg, old)  # the saved values; keys added since keep their defaults
     cfg.run_dir = str(run_dir)
-    torch.set_num_threads(cfg.threads)  # as the run had: `threads=1` beside other runs
+    set_torch_options(cfg)  # as the run had: `threads=1` beside other runs
     torch.manual_seed(cfg.seed)
     env, eval_env, crail, transitions, _ = build(cfg)
     env.close()
@@ -835,10 +843,7 @@ def run(cfg: DictConfig) -> dict:
             print(f"  resumed with {key}: {a!r} -> {b!r}", flush=True)
     elif (run_dir / "logs").exists():
         print(f"{run_dir} holds no checkpoint: starting at frame 0, its log rows are rewritten", flush=True)
-    torch.set_num_threads(cfg.threads)
-    # Tiny importance weights make tiny gradients; denormal floats slow CPU
-    # matmuls several-fold (REINFORCE x NN: 53 -> 17 ms an update, docs/results.md).
-    torch.set_flush_denormal(True)
+    set_torch_options(cfg)
     torch.manual_seed(cfg.seed)
     warnings.filterwarnings("ignore", category=DeprecationWarning, module="torchrl|tensordict")  # theirs, not ours
     env, eval_env, crail, transitions, sequences = build(cfg)
