@@ -1,5 +1,6 @@
 """ISReinforceLoss's weightings: per-decision importance sampling checked by hand, bootstrapping,
 masking, and the real six-module CRAIL mixture."""
+import copy
 import math
 
 import numpy as np
@@ -324,6 +325,25 @@ def test_real_mixture_reinforce_modules_get_a_policy_gradient(real_batches, labe
             assert out["rho_zero_frac"] == 1.0 and norm == 0, name
 
 
+def test_real_mixture_value_gradient_of_each_value_loss(real_batches):
+    # in the per-step mixture rho(h) of a window underflows: min(1, rho(h)) is ~0 for every window, so
+    # "weighted" leaves REINFORCE's V where it is; "self_normalized" and Eq. 7 ("target") still fit it
+    crail, batch = real_batches["crail"]
+    for name in ("reinforce_nn", "reinforce_rbf"):
+        module = crail.modules[name]
+        norms = {}
+        for value_loss in ("target", "weighted", "self_normalized"):
+            loss = copy.deepcopy(module.loss)  # the learner's loss, BC term and all, with another value loss
+            loss.value_loss = value_loss
+            value_params = [p for p in loss.value_network_params.values(True, True) if p.requires_grad]
+            out = loss(batch)
+            grads = torch.autograd.grad(out["loss_value"], value_params, allow_unused=True)
+            norms[value_loss] = float(torch.sqrt(sum(g.pow(2).sum() for g in grads if g is not None)))
+        assert out["log_rho_max"] < -50, name  # every min(1, rho(h)) is below e^-50 = 2e-22
+        assert norms["weighted"] < 1e-15 * norms["self_normalized"], (name, norms)
+        assert norms["self_normalized"] > 1e-3 and norms["target"] > 1e-3, (name, norms)
+
+
 @pytest.mark.parametrize("weighting", ["per_decision_self_normalized", "multiple"])
 def test_weighted_value_loss_by_hand(weighting):
     # value_loss="weighted": 1/2 mean_{k,t} min(1, rho(h_k)) (V(x_t) - G_t)^2, G_t with the tail
@@ -346,6 +366,25 @@ def test_weighted_value_loss_by_hand(weighting):
     np.testing.assert_allclose(g_eq7, np.array(C[:6]).reshape(B, T) / (B * T), rtol=1e-5)
 
 
+def test_self_normalized_value_loss_by_hand():
+    # value_loss="self_normalized": 1/2 mean_{k,t} c_k (V(x_t) - G_t)^2 with c_k = B rho(h_k) / sum_j rho(h_j),
+    # G_t with the tail gamma^{T-t} V(x_T); d/dc_j = c_k (c_j - G_j) / n
+    loss = ISReinforceLoss(_actor(), _critic(), gamma=GAMMA, value_loss="self_normalized", bootstrap=True)
+    for log_mu in (LOG_MU, [[200.0] * T] * B):  # the second: every rho(h) ~ e^-600, exactly 0 in float32
+        out, _, g_value, _ = _per_step_grads(loss, _batch(log_mu=log_mu, terminated=[[False] * T] * B))
+        log_pi = [[_log_pi(3 * k + t, U[k][t]) for t in range(T)] for k in range(B)]
+        log_rho = [sum(log_pi[k][u] - log_mu[k][u] for u in range(T)) for k in range(B)]
+        top = max(log_rho)
+        c = [B * math.exp(lr - top) / sum(math.exp(x - top) for x in log_rho) for lr in log_rho]
+        expected = np.zeros((B, T))
+        for k in range(B):
+            for t in range(T):
+                g = sum(GAMMA ** (u - t) * R[k][u] for u in range(t, T)) + GAMMA ** (T - t) * C[6 + k]
+                expected[k, t] = c[k] * (C[3 * k + t] - g) / (B * T)
+        np.testing.assert_allclose(g_value, expected, rtol=1e-4, atol=1e-7)
+        assert np.abs(g_value).max() > 1e-3  # it moves V where "weighted" (min(1, rho) = 0) leaves it
+
+
 def test_unknown_value_loss_names_the_choices():
-    with pytest.raises(ValueError, match=r"Unknown value_loss 'mc'; valid value losses: \['target', 'weighted'\]"):
+    with pytest.raises(ValueError, match=r"Unknown value_loss 'mc'; valid value losses: \['target', 'weighted', 'self_normalized'\]"):
         ISReinforceLoss(_actor(), _critic(), value_loss="mc")

@@ -27,7 +27,7 @@ SEQUENCE_WEIGHTINGS = ("multiple", "truncated", "self_normalized")
 PER_DECISION_WEIGHTINGS = tuple(f"per_decision_{w}" for w in SEQUENCE_WEIGHTINGS)
 WEIGHTINGS = SEQUENCE_WEIGHTINGS + PER_DECISION_WEIGHTINGS
 BASELINES = ("mean", "value", "none")
-VALUE_LOSSES = ("target", "weighted")
+VALUE_LOSSES = ("target", "weighted", "self_normalized")
 
 
 class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossModule):
@@ -86,6 +86,15 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
       self-normalised target pulls it to that window's return. It suits
       the episodic mixture (Alg. 2), whose windows each come from one
       module (ratio exactly 1 for it).
+    - ``value_loss="self_normalized"``: the same regression with the window
+      weights normalised over the batch, ``c^k = K rho(h_k) / sum_j rho(h_j)``
+      (a softmax of ``log rho(h)``, mean 1, finite with no clamp). It suits
+      the per-step mixture (Alg. 1), where ``rho(h)`` of a 300-step window is
+      ``e^-1000`` or less and ``min(1, rho(h))`` is exactly 0 for every
+      window, so ``"weighted"`` leaves V_i where it is: here the windows
+      most likely under pi_i carry the fit, on their plain returns. (Eq. 7
+      with self-normalised per-decision weights counts a distant reward K
+      times in the window that carries the weight and ~0 times in the others.)
     - **Bootstrap** (``bootstrap=``): the Monte Carlo target stops at the end
       of the window, so ``Y_t`` covers T - t steps only. With ``bootstrap``
       the tail is added: ``gamma^{T-t} w(rho_{t:T-1}) V_i(x_T)``, with
@@ -132,8 +141,10 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
             no clamp.
         baseline (str): ``"mean"``, ``"value"`` or ``"none"``. Defaults to ``"mean"``.
         value_loss (str): ``"target"`` (Eq. 7: regress V_i on the weighted
-            target ``Y_t``) or ``"weighted"`` (regress V_i on the return,
-            each window weighted by ``min(1, rho(h))``). Defaults to ``"target"``.
+            target ``Y_t``), ``"weighted"`` (regress V_i on the return,
+            each window weighted by ``min(1, rho(h))``) or ``"self_normalized"``
+            (the same, each window weighted by ``K rho(h) / sum rho(h)``).
+            Defaults to ``"target"``.
         bootstrap (bool, optional): add ``gamma^{T-t} w V_i(x_T)`` to the V
             targets. Defaults to ``None``: on for the per-decision
             weightings, off for the sequence weightings (Eq. 7 as printed).
@@ -383,7 +394,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
             loss_actor, b, w, target = self._sequence_terms(log_pi, log_step_ratio, reward, valid, pred, tail, returns)
             zero_frac = (w == 0).to(reward.dtype).mean()
         value_weight = maskf
-        if self.value_loss == "weighted":
+        if self.value_loss != "target":
             weight, target = self._weighted_value_terms(log_step_ratio, reward, valid, tail)
             value_weight = maskf * weight
         loss_value = 0.5 * ((pred - target).pow(2) * value_weight).sum() / maskf.sum()
@@ -461,8 +472,13 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
     def _weighted_value_terms(
         self, log_step_ratio: torch.Tensor, reward: torch.Tensor, valid: torch.Tensor, tail: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``value_loss="weighted"``: the weights ``min(1, rho(h))`` and the returns ``G_t`` (+ tail)."""
-        weight = log_step_ratio.sum(-1, keepdim=True).clamp(max=0.0).exp().expand_as(reward)
+        """``value_loss="weighted"`` or ``"self_normalized"``: the window weights ``min(1, rho(h))`` or
+        ``K rho(h) / sum rho(h)``, and the returns ``G_t`` (+ tail)."""
+        log_rho = log_step_ratio.sum(-1, keepdim=True)
+        if self.value_loss == "self_normalized":
+            weight = (torch.softmax(log_rho, dim=0) * log_rho.shape[0]).expand_as(reward)
+        else:
+            weight = log_rho.clamp(max=0.0).exp().expand_as(reward)
         return weight, self._returns_to_go(reward, valid, tail)
 
     def _discounted_tail(self, valid: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:

@@ -53,7 +53,8 @@ agent:
                              # (each reward by the ratio up to its step) or per sequence (Eq. 4, the paper's),
                              # x multiple | truncated | self_normalized
   value_loss: target         # V of REINFORCE and fixed controllers: target (Eq. 7, V on the weighted return) |
-                             # weighted (V on the return, each step weighted by min(1, rho); the cpg experiment's)
+                             # weighted (V on the return, each window weighted by min(1, rho); the cpg experiment's) |
+                             # self_normalized (V on the return, each window weighted by K rho / sum rho)
   truncation: 10.0           # C of the truncated ratio min(rho, C)
   max_grad_norm:             # gradient-norm clipping by algorithm or algorithm_approximator; a module of no
     reinforce: 10.0          # key is not clipped (as torchrl's SAC and DDPG recipes). A number clips every module.
