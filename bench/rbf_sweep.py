@@ -237,7 +237,9 @@ def train_one(args, lr: float, seed: int) -> dict:
     env = make_env(TASK, "gymnasium", seed=seed)
     obs_dim, spec = env.observation_spec["observation"].shape[-1], env.full_action_spec["action"]
     description = f"{args.algo}-rbf"
-    crail = CRAIL.build([description], obs_dim, spec, lr={args.algo: lr}, bc_coef=0.0)
+    alpha = {} if args.alpha is None else {"alpha_init": args.alpha, "fixed_alpha": True}
+    crail = CRAIL.build([description], obs_dim, spec, lr={args.algo: lr}, bc_coef=0.0,
+                        **({f"{args.algo}_kwargs": alpha} if alpha else {}))
     module = crail.modules[f"{args.algo}_rbf"]
     if args.actor_lr is not None:
         split_actor_step_size(module, args.actor_lr)
@@ -290,7 +292,8 @@ def run_sweep(args) -> None:
           f"mean return of {args.eval_episodes} deterministic episode(s) (eval seed = seed + 1000); train: "
           f"mean return of the last 3 training episodes (exploring)")
     print(f"{args.num_bases} bases per network; actor step size "
-          f"{'as the critics' if args.actor_lr is None else args.actor_lr}; at the end, on {args.batch_size} stored "
+          f"{'as the critics' if args.actor_lr is None else args.actor_lr}; temperature "
+          f"{'tuned from 1' if args.alpha is None else f'fixed at {args.alpha}'}; at the end, on {args.batch_size} stored "
           "states: spread = std of tanh(loc) across states, |loc| = mean pre-tanh |loc|, sat = fraction |loc| > 2")
     half = args.frames // 2
     print(f"{'lr':>8}{'seed':>6}{f'|a| @{half}':>12}{f'|a| @{args.frames}':>12}{'return':>10}{'zero-action':>13}"
@@ -331,8 +334,12 @@ def main() -> None:
     s.add_argument("--eval-episodes", type=int, default=1, help="deterministic episodes at the end")
     s.add_argument("--num-bases", type=int, default=64, help="bases of every RBF network (Table 2: 64)")
     s.add_argument("--actor-lr", type=float, default=None, help="the actor's own Adam step size (default: --lrs)")
+    s.add_argument("--alpha", type=float, default=None,
+                   help="keep SAC's temperature fixed at this value, as the paper does (default: tuned from 1)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
+    if args.command == "sweep" and args.alpha is not None and (args.algo not in ("sac", "sac2") or not args.alpha > 0):
+        parser.error(f"--alpha {args.alpha} needs --algo sac or sac2 (got {args.algo}) and a value > 0.")
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     if args.command == "sweep" and args.num_bases != 64:  # every RBF network of the modules built below
