@@ -732,7 +732,7 @@ def load_run(run_dir: str | Path) -> LoadedRun:
         raise FileNotFoundError(f"{run_dir} holds no config.yaml: not a run folder of recipes/train.py.")
     old = OmegaConf.load(saved)
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=[f"experiment={old.experiment.name}"])
+        cfg = compose("config", overrides=[f"experiment={_experiment_option(old, saved)}"])
     cfg = OmegaConf.merge(cfg, old)  # the saved values; keys added since keep their defaults
     cfg.run_dir = str(run_dir)
     set_torch_options(cfg)  # as the run had: `threads=1` beside other runs
@@ -741,6 +741,17 @@ def load_run(run_dir: str | Path) -> LoadedRun:
     env.close()
     counters = load_checkpoint(run_dir, crail, transitions)
     return LoadedRun(cfg, crail, eval_env, transitions, int(counters["frames"]))
+
+
+def _experiment_option(saved: DictConfig, path: Path) -> str:
+    """The ``experiment=`` option of a saved config: its name, or ``single`` for ``single_<module>``."""
+    name, options = saved.experiment.name, sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("*.yaml"))
+    if name in options:
+        return name
+    if name == f"single_{saved.experiment.get('module')}":
+        return "single"
+    raise ValueError(f"{path}: experiment {name!r} is none of recipes/config/experiment/ ({options}) "
+                     "nor single_<module>.")
 
 
 def _load_checkpoint(run_dir: Path, crail: CRAIL, transitions) -> tuple[dict, dict]:

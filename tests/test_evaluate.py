@@ -56,8 +56,40 @@ def test_evaluate_restores_the_run_and_scores_every_policy_both_ways(tmp_path):
     assert float(written[-1]["stochastic"]) == pytest.approx(rows[-1]["stochastic"])
 
 
+def test_evaluate_recalibrates_the_offsets_on_new_episodes(tmp_path):
+    # DPG x RBF alone: its calibration episode is its greedy policy, so a by-hand rollout repeats it
+    run_dir = tmp_path / "run"
+    with pytest.warns(UserWarning, match="at least one stochastic module"):
+        train.run(config(run_dir, "experiment=single", "experiment.module=dpg-rbf", "agent.gamma=0.5"))
+    with pytest.warns(UserWarning, match="at least one stochastic module"):
+        kept = evaluate.main([str(run_dir), "--episodes", "1"])
+    assert kept[0]["offset"] == 0.0 and kept[0]["calibration_episodes"] == 0  # trained without calibration
+    with pytest.warns(UserWarning, match="at least one stochastic module"):
+        rows = evaluate.main([str(run_dir), "--episodes", "1", "--recalibrate", "1"])
+    assert rows[0]["calibration_episodes"] == 1
+    # by hand: b = mean over t of V(x_t) - G_t, G_t = sum_k 0.5^k r_{t+k}, over the 10 - 7 + 1 = 4 steps
+    # whose return-to-go the 10-step episode holds (0.5^7 <= 0.01)
+    with pytest.warns(UserWarning, match="at least one stochastic module"):
+        run = train.load_run(run_dir)
+    actor = run.crail.modules["dpg_rbf"].actor
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        episode = run.eval_env.rollout(10, actor, break_when_any_done=True)
+        values = run.crail.mixture.state_values(episode.select("observation"))[..., 0].tolist()
+    rewards = episode["next", "reward"].reshape(-1).tolist()
+    assert len(rewards) == 10
+    diffs = [values[t] - sum(0.5 ** k * rewards[t + k] for k in range(10 - t)) for t in range(4)]
+    assert rows[0]["offset"] == pytest.approx(sum(diffs) / 4, rel=1e-4, abs=1e-5)
+    with pytest.raises(SystemExit, match="--recalibrate must be >= 0"):
+        evaluate.main([str(run_dir), "--recalibrate", "-1"])
+
+
 def test_evaluate_refuses_folders_without_a_checkpoint_and_bad_episode_counts(tmp_path):
     with pytest.raises(SystemExit, match=r"no checkpoint/ in \['.*nowhere'\]"):
         evaluate.main([str(tmp_path / "nowhere")])
     with pytest.raises(SystemExit, match="--episodes must be >= 1, got 0"):
         evaluate.main([str(tmp_path), "--episodes", "0"])
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.yaml").write_text("experiment:\n  name: nope\n")
+    with pytest.raises(ValueError, match=r"experiment 'nope' is none of recipes/config/experiment/ \(\['clis', "):
+        train.load_run(bad)
