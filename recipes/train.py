@@ -606,6 +606,22 @@ def evaluate_baselines(env, cfg: DictConfig) -> dict[str, float]:
             "uniform random": evaluate(UniformRandomPolicy(spec), env, n, steps, ExplorationType.RANDOM)}
 
 
+def run_baselines(run_dir: Path, env, cfg: DictConfig) -> dict[str, float]:
+    """The run's ``baselines.json``: read if an earlier end of the same run wrote it (a rerun of a finished
+    run, whose evaluation env has seen other episodes, would score other ones), else evaluated and written."""
+    path = run_dir / "baselines.json"
+    if path.is_file():
+        try:
+            saved = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            saved = None
+        if isinstance(saved, dict) and set(saved) == {"zero action", "uniform random"}:
+            return saved
+    baselines = evaluate_baselines(env, cfg)
+    path.write_text(json.dumps(baselines, indent=1))
+    return baselines
+
+
 def evaluate_all(crail: CRAIL, env, cfg: DictConfig, videos: EvalVideos | None = None,
                  step: int = 0) -> tuple[dict[str, float], dict[str, dict]]:
     """The mean returns of every module alone (greedy), the mixture greedy (``mixture``: the top-weighted
@@ -1032,9 +1048,8 @@ def run(cfg: DictConfig) -> dict:
     weights = final_weights(crail, transitions)
     print_table(latest_eval, weights, modules, {n: m.num_updates for n, m in crail.modules.items()})
     baselines = {}
-    if cfg.eval.episodes > 0:  # beside the table and in the figures (not in the logs: a rerun recomputes them)
-        baselines = evaluate_baselines(eval_env, cfg)
-        (run_dir / "baselines.json").write_text(json.dumps(baselines, indent=1))
+    if cfg.eval.episodes > 0:  # beside the table and in the figures, once per run folder
+        baselines = run_baselines(run_dir, eval_env, cfg)
         print("baselines: " + ", ".join(f"{k} {v:.1f}" for k, v in baselines.items()))
     idle = [n for n, m in crail.modules.items() if m.data == "sequences" and m.num_updates == 0]
     if idle and counters["updates"] > 0:

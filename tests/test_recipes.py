@@ -260,6 +260,19 @@ def test_recipe_step_sizes_are_the_library_defaults(tmp_path):
     assert {k.replace("_", "-"): v for k, v in cfg.agent.lr.items()} == DEFAULT_LR
 
 
+def test_a_rerun_of_a_finished_run_keeps_its_baselines(tmp_path):
+    # the rerun's evaluation env has seen other episodes than the first end's: it would score other baselines
+    train.run(config(tmp_path, "experiment=cpg"))
+    first = (tmp_path / "baselines.json").read_text()
+    result = train.run(config(tmp_path, "experiment=cpg"))
+    assert (tmp_path / "baselines.json").read_text() == first
+    assert result["baselines"] == json.loads(first)
+    (tmp_path / "baselines.json").write_text("{not json")  # a damaged file is evaluated and written again
+    again = train.run(config(tmp_path, "experiment=cpg"))["baselines"]
+    assert set(again) == {"zero action", "uniform random"}
+    assert json.loads((tmp_path / "baselines.json").read_text()) == again
+
+
 def test_baselines_zero_action_by_hand():
     # the zero action's return is the sum of the env's rewards under u = 0, episode by episode
     from omegaconf import OmegaConf
