@@ -47,7 +47,7 @@ def evaluate_run(train, run_dir: Path, episodes: int, recalibrate: int = 0) -> l
         run.cfg.eval.episodes, run.cfg.eval.stochastic_modules = episodes, True
     if recalibrate:
         calibrate_values(run.crail, run.eval_env, recalibrate, run.cfg.eval.max_episode_steps, run.cfg.agent.gamma)
-    offsets = dict(zip(run.crail.modules, run.crail.mixture.value_offsets.tolist()))
+    offsets = run.crail.mixture.value_offsets_by_name()
     returns, _ = train.evaluate_all(run.crail, run.eval_env, run.cfg)
     weights = train.final_weights(run.crail, run.transitions)
     run.eval_env.close()

@@ -495,7 +495,7 @@ class CRAIL:
     # --------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
         return {"modules": {n: m.state_dict() for n, m in self.modules.items()}, "beta": self.mixture.beta,
-                "value_offsets": dict(zip(self.mixture.names, self.mixture.value_offsets.tolist()))}
+                "value_offsets": self.mixture.value_offsets_by_name()}
 
     def load_state_dict(self, state: dict) -> None:
         names = sorted(state.get("modules", {}))

@@ -197,6 +197,10 @@ class MixtureActor(TensorDictModuleBase):
         values = self.state_values(tensordict)
         return values - self.value_offsets.to(values)
 
+    def value_offsets_by_name(self) -> dict[str, float]:
+        """b of Eq. 2 as a mapping component name -> offset (what :meth:`set_value_offsets` takes back)."""
+        return dict(zip(self.names, self.value_offsets.tolist()))
+
     def set_value_offsets(self, offsets: "dict[str, float] | Sequence[float] | torch.Tensor") -> None:
         """Sets b of Eq. 2, ``alpha = softmax(beta * (V(x) - b))``: one finite number per component, a sequence in
         component order or a mapping name -> offset (components it leaves out keep theirs). Zeros are the

@@ -30,6 +30,11 @@ BASELINES = ("mean", "value", "none")
 VALUE_LOSSES = ("target", "weighted", "self_normalized")
 
 
+def _self_normalized_weights(log_rho: torch.Tensor) -> torch.Tensor:
+    """``K rho^k / sum_j rho^j`` over dim 0 (the K sequences), from log-ratios: a softmax, mean 1, finite."""
+    return torch.softmax(log_rho, dim=0) * log_rho.shape[0]
+
+
 class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossModule):
     r"""Off-policy REINFORCE on sequences ``h`` of length T, with a BC term.
 
@@ -303,7 +308,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         if self.base_weighting == "truncated":
             return log_rho.clamp(max=self.log_truncation).exp()
         if mask is None:
-            return torch.softmax(log_rho, dim=0) * log_rho.shape[0]
+            return _self_normalized_weights(log_rho)
         w = torch.softmax(log_rho.masked_fill(~mask, -math.inf), dim=0) * mask.sum(0)
         return torch.where(mask, w, torch.zeros_like(w))  # all-masked columns: 0, not nan
 
@@ -476,7 +481,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         ``K rho(h) / sum rho(h)``, and the returns ``G_t`` (+ tail)."""
         log_rho = log_step_ratio.sum(-1, keepdim=True)
         if self.value_loss == "self_normalized":
-            weight = (torch.softmax(log_rho, dim=0) * log_rho.shape[0]).expand_as(reward)
+            weight = _self_normalized_weights(log_rho).expand_as(reward)
         else:
             weight = log_rho.clamp(max=0.0).exp().expand_as(reward)
         return weight, self._returns_to_go(reward, valid, tail)
