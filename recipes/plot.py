@@ -178,14 +178,14 @@ class Run:
         return names
 
     def baselines(self) -> dict[str, float]:
-        """``baselines.json`` (the recipe's zero-action and random returns), or nothing."""
+        """``baselines.json`` (the recipe's zero-action and random returns, without their episode count), or nothing."""
         path = self.run_dir / "baselines.json"
         try:
             data = json.loads(path.read_text()) if path.is_file() else {}
         except (OSError, json.JSONDecodeError):
             warn(f"cannot read {path}; no baselines drawn for this run")
             return {}
-        return {str(k): float(v) for k, v in data.items() if isinstance(v, (int, float))}
+        return {str(k): float(v) for k, v in data.items() if isinstance(v, (int, float)) and k != "episodes"}
 
     def mass_change_frame(self) -> float | None:
         steps, _ = read_scalar_csv(self.scalars / "train" / "mass_scale.csv")

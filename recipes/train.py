@@ -78,6 +78,9 @@ RESUMABLE_KEYS = ("collector.total_frames", "collector.max_seconds", "eval.", "l
 EXPERIMENT_OWNED = ("bc_coef", "weighting", "value_loss")
 # learner.mode: sync, every module updated in the training loop; async, in workers on their own clocks (docs/scale.md)
 LEARNER_MODES = ("sync", "async")
+# baselines.json: the return of each baseline policy, and the number of episodes they were scored on
+BASELINES = ("zero action", "uniform random")
+BASELINE_EPISODES = "episodes"
 
 
 # ----------------------------------------------------------------------------- set-up
@@ -602,23 +605,28 @@ def evaluate_baselines(env, cfg: DictConfig) -> dict[str, float]:
     spec = env.full_action_spec["action"]
     zero = FixedPolicy(lambda obs: torch.zeros(*obs.shape[:-1], spec.shape[-1], dtype=obs.dtype), spec)
     n, steps = max(cfg.eval.episodes, 3), cfg.eval.max_episode_steps
-    return {"zero action": evaluate(zero, env, n, steps),
-            "uniform random": evaluate(UniformRandomPolicy(spec), env, n, steps, ExplorationType.RANDOM)}
+    return {BASELINES[0]: evaluate(zero, env, n, steps),
+            BASELINES[1]: evaluate(UniformRandomPolicy(spec), env, n, steps, ExplorationType.RANDOM)}
 
 
 def run_baselines(run_dir: Path, env, cfg: DictConfig) -> dict[str, float]:
-    """The run's ``baselines.json``: read if an earlier end of the same run wrote it (a rerun of a finished
-    run, whose evaluation env has seen other episodes, would score other ones), else evaluated and written."""
+    """The run's ``baselines.json``: read if an earlier end of the same run wrote it over as many episodes
+    (a rerun of a finished run, whose evaluation env has seen other episodes, would score other ones), else
+    evaluated and written with the number of episodes it scored."""
     path = run_dir / "baselines.json"
+    episodes = max(cfg.eval.episodes, 3)
     if path.is_file():
         try:
             saved = json.loads(path.read_text())
         except json.JSONDecodeError:
             saved = None
-        if isinstance(saved, dict) and set(saved) == {"zero action", "uniform random"}:
-            return saved
+        if isinstance(saved, dict) and set(saved) - {BASELINE_EPISODES} == set(BASELINES):
+            scored = saved.get(BASELINE_EPISODES, episodes)  # files written before the count was kept
+            if scored == episodes:
+                return {name: saved[name] for name in BASELINES}
+            print(f"{path} scored {scored} episodes and eval.episodes asks {episodes}: evaluating the baselines again")
     baselines = evaluate_baselines(env, cfg)
-    path.write_text(json.dumps(baselines, indent=1))
+    path.write_text(json.dumps({**baselines, BASELINE_EPISODES: episodes}, indent=1))
     return baselines
 
 

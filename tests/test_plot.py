@@ -181,7 +181,9 @@ def test_empty_scalars_folder_is_explained(plot, tmp_path):
 
 def test_baselines_are_drawn_at_their_mean_over_seeds(plot, runs, monkeypatch):
     (runs / "crail_s0" / "baselines.json").write_text(json.dumps({"zero action": -1.0, "uniform random": -300.0}))
-    (runs / "crail_s1" / "baselines.json").write_text(json.dumps({"zero action": 3.0, "uniform random": -200.0}))
+    # the episode count the recipe writes beside them is no baseline
+    (runs / "crail_s1" / "baselines.json").write_text(
+        json.dumps({"zero action": 3.0, "uniform random": -200.0, "episodes": 10}))
     lines = []
     monkeypatch.setattr(plot.plt.Axes, "axhline", lambda ax, y, **kw: lines.append((kw["label"], y)))
     crail = [r for r in plot.find_runs([runs]) if r.label == "crail"]

@@ -266,11 +266,22 @@ def test_a_rerun_of_a_finished_run_keeps_its_baselines(tmp_path):
     first = (tmp_path / "baselines.json").read_text()
     result = train.run(config(tmp_path, "experiment=cpg"))
     assert (tmp_path / "baselines.json").read_text() == first
-    assert result["baselines"] == json.loads(first)
+    saved = json.loads(first)
+    assert saved.pop("episodes") == 3  # TINY's eval.episodes is below the minimum of 3
+    assert result["baselines"] == saved
     (tmp_path / "baselines.json").write_text("{not json")  # a damaged file is evaluated and written again
     again = train.run(config(tmp_path, "experiment=cpg"))["baselines"]
     assert set(again) == {"zero action", "uniform random"}
-    assert json.loads((tmp_path / "baselines.json").read_text()) == again
+    assert json.loads((tmp_path / "baselines.json").read_text()) == {**again, "episodes": 3}
+
+
+def test_a_rerun_with_more_evaluation_episodes_scores_its_baselines_again(tmp_path, capsys):
+    train.run(config(tmp_path, "experiment=cpg"))
+    before = json.loads((tmp_path / "baselines.json").read_text())
+    after = train.run(config(tmp_path, "experiment=cpg", "eval.episodes=4"))["baselines"]
+    assert "scored 3 episodes and eval.episodes asks 4" in capsys.readouterr().out
+    assert json.loads((tmp_path / "baselines.json").read_text()) == {**after, "episodes": 4}
+    assert after["uniform random"] != before["uniform random"]  # four other random episodes
 
 
 def test_baselines_zero_action_by_hand():
