@@ -58,6 +58,7 @@ from crail_torchrl.learner.checkpoint import (  # noqa: E402
     recover_checkpoint,
 )
 from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_folder  # noqa: E402
+from crail_torchrl.learner.run_lock import check_run_folder_free, hold_run_folder  # noqa: E402
 from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy  # noqa: E402
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg  # noqa: E402
 from crail_torchrl.ray_local import init_ray, keep_on_loopback  # noqa: E402
@@ -317,10 +318,12 @@ def check_run_matches(run_dir: Path, meta: dict) -> None:
 
 
 def preflight(cfg: DictConfig) -> dict:
-    """Every check that needs no env and writes nothing: the values, the experiment's own keys, and
-    whether the run folder may be resumed by this configuration. Returns the allowed changes."""
+    """Every check that needs no env and writes nothing: the values, the experiment's own keys, whether
+    another process trains in the run folder, and whether this configuration may resume it. Returns the
+    allowed changes."""
     validate(cfg)
     check_experiment_overrides(cfg)
+    check_run_folder_free(cfg.run_dir)
     return check_resume(cfg)
 
 
@@ -390,6 +393,8 @@ def check_sweep_folders(config: DictConfig) -> None:
             cfg = compose(config_name=config.hydra.job.config_name, overrides=list(job), return_hydra_config=True)
             folders.setdefault(str(cfg.hydra.sweep.subdir), []).append(
                 " ".join(o for o in job if o.split("=")[0].lstrip("+~") in swept))
+    for folder in folders:  # a sweep rerun while one of its runs still trains
+        check_run_folder_free(Path(config.hydra.sweep.dir) / folder)
     shared = {folder: jobs for folder, jobs in folders.items() if len(jobs) > 1}
     if shared:
         folder, jobs = next(iter(shared.items()))
@@ -867,8 +872,14 @@ def truncate_csv_logs(scalars: Path, frames: int) -> int:
 
 # ----------------------------------------------------------------------------- training
 def run(cfg: DictConfig) -> dict:
-    """Trains, evaluates, logs and checkpoints one run; returns the final evaluation."""
+    """Trains, evaluates, logs and checkpoints one run; returns the final evaluation. One process at a time
+    trains in a run folder: a second one gets a ``RunFolderInUse`` error before it writes anything."""
     allowed = preflight(cfg)  # before anything is written
+    with hold_run_folder(cfg.run_dir):
+        return _run(cfg, allowed)
+
+
+def _run(cfg: DictConfig, allowed: dict) -> dict:
     run_dir = Path(cfg.run_dir)
     found, why = find_checkpoint(run_dir / CHECKPOINT)
     if found is not None:  # the first lines of a resumed run

@@ -167,6 +167,28 @@ def test_a_bad_override_leaves_the_filesystem_untouched_with_hydra(tmp_path):
     assert list(tmp_path.iterdir()) == []  # no run_dir, no hydra/, no train.log, no outputs/
 
 
+def test_a_second_process_in_a_run_folder_is_refused_and_a_killed_holder_frees_it(tmp_path, hold_elsewhere):
+    from crail_torchrl.learner.run_lock import RunFolderInUse, check_run_folder_free, hold_run_folder
+
+    run_dir = tmp_path / "run"
+    frames = train.run(config(run_dir))["frames"]  # a finished run: its folder is free again once run() returns
+    files = lambda: {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file() and p.name != ".lock"}  # noqa: E731
+    before = files()
+    holder = hold_elsewhere(run_dir)
+    with pytest.raises(RunFolderInUse, match=f"is in use by another process \\(pid {holder.pid}\\)"):
+        train.run(config(run_dir))
+    with pytest.raises(RunFolderInUse, match=str(run_dir)):
+        with hold_run_folder(run_dir):
+            pass
+    assert files() == before  # nothing written
+    holder.kill()  # SIGKILL: the operating system drops the lock with its holder
+    holder.wait()
+    check_run_folder_free(run_dir)
+    with hold_run_folder(run_dir), hold_run_folder(run_dir):  # one process may hold its folder twice
+        check_run_folder_free(run_dir)
+    assert train.run(config(run_dir))["frames"] == frames  # the finished run, rerun
+
+
 def test_csv_truncation_drops_later_and_cut_rows(tmp_path):
     log = tmp_path / "scalars" / "eval" / "x.csv"
     log.parent.mkdir(parents=True)

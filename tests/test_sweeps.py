@@ -108,3 +108,24 @@ def test_a_sweep_whose_runs_would_share_a_folder_is_refused_before_anything_is_w
     out = sweep(sweep_dir, "env.task=halfcheeta", cwd=tmp_path)  # a bad shared override: the sweep never starts
     assert out.returncode != 0 and "halfcheeta" in out.stderr + out.stdout
     assert not sweep_dir.exists()
+
+
+def test_a_run_folder_in_use_is_refused_before_anything_is_written(tmp_path, hold_elsewhere):
+    sweep_dir = tmp_path / "sweep"
+    busy = sweep_dir / RUNS[1]
+    holder = hold_elsewhere(busy)
+    in_use = f"{busy} is in use by another process (pid {holder.pid})"
+    # the sweep that holds the folder: a second one is refused before it starts
+    out = sweep(sweep_dir, cwd=tmp_path)
+    assert out.returncode != 0 and in_use in out.stderr + out.stdout
+    # one run into it, as from the command line
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    out = subprocess.run([sys.executable, str(TRAIN), f"run_dir={busy}", "seed=1", *TINY], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=400)
+    assert out.returncode == 1 and in_use in out.stderr
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == [
+        "sweep", f"sweep/{RUNS[1]}", f"sweep/{RUNS[1]}/.lock"]  # no other run folder, no hydra/, no train.log
+    holder.kill()  # SIGKILL: the operating system drops the lock with its holder
+    holder.wait()
+    out = sweep(sweep_dir, cwd=tmp_path)
+    check_runs(sweep_dir, out)
