@@ -3,8 +3,8 @@
 ``ISReinforceLoss(value_loss="self_normalized")`` weights window k by
 ``c^k = K rho(h_k) / sum_j rho(h_j)``, with ``log rho(h)`` summed over the
 window's valid steps. A window that an episode's end cuts short has fewer
-factors in rho(h) than a full one, so on tasks whose episodes end, the
-weights lean to the short windows: those that start just before a fall.
+factors in rho(h) than a full one, so the weights lean to the short
+windows: those that start just before a fall, or before the time limit.
 
 This collects ``--frames`` frames with the untrained six-module ``crail``
 mixture (as a training run starts; the window sampler, T = ``--seq-len``,
@@ -14,7 +14,7 @@ shortest window's share of the weight (1/K if length did not matter) and
 how often it is the heaviest, and the median ESS ``(sum c)^2 / sum c^2``:
 
     python bench/window_weights.py --task Hopper-v5             # about 2 minutes a seed, 1 thread
-    python bench/window_weights.py --task HalfCheetah-v5        # no episode ends: every window is full
+    python bench/window_weights.py --task HalfCheetah-v5        # no falls: the 1,000-step limit cuts windows
 
 Results: docs/losses.md ("Per-step mode: a self-normalised V regression").
 """
