@@ -28,6 +28,7 @@ from torchrl.envs.utils import ExplorationType
 
 from crail_torchrl.envs import make_env
 from crail_torchrl.learner import CRAIL, make_replay_buffers, sample_sequences
+from crail_torchrl.objectives.is_reinforce import first_episode_steps, self_normalized_weights
 
 
 def window_rows(crail: CRAIL, sequences, module: str, batches: int, K: int, T: int) -> torch.Tensor:
@@ -36,13 +37,12 @@ def window_rows(crail: CRAIL, sequences, module: str, batches: int, K: int, T: i
     for _ in range(batches):
         batch = sample_sequences(sequences).reshape(K, T)
         done = batch["next", "done"].reshape(K, T)
-        valid = torch.ones_like(done)
-        valid[:, 1:] = (~done[:, :-1]).cumprod(-1).bool()  # steps past the episode's end are masked
+        valid = first_episode_steps(done)  # steps past the episode's end are masked, as in the loss
         length = valid.sum(-1).to(torch.float64)
         with torch.no_grad():
             log_pi = actor.log_density(batch, batch["action"]).reshape(K, T)
         log_rho = ((log_pi - batch["action_log_prob"].reshape(K, T)) * valid).sum(-1)
-        c = K * torch.softmax(log_rho.to(torch.float64), 0)  # c^k = K rho(h_k) / sum_j rho(h_j)
+        c = self_normalized_weights(log_rho.to(torch.float64))  # c^k = K rho(h_k) / sum_j rho(h_j)
         shortest = int(length.argmin())
         rows.append([length.mean(), (c * length).sum() / K, c[shortest] / K,
                      float(int(c.argmax()) == shortest), c.sum() ** 2 / (c ** 2).sum()])

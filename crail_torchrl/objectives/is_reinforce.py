@@ -30,9 +30,17 @@ BASELINES = ("mean", "value", "none")
 VALUE_LOSSES = ("target", "weighted", "self_normalized")
 
 
-def _self_normalized_weights(log_rho: torch.Tensor) -> torch.Tensor:
+def self_normalized_weights(log_rho: torch.Tensor) -> torch.Tensor:
     """``K rho^k / sum_j rho^j`` over dim 0 (the K sequences), from log-ratios: a softmax, mean 1, finite."""
     return torch.softmax(log_rho, dim=0) * log_rho.shape[0]
+
+
+def first_episode_steps(done: torch.Tensor) -> torch.Tensor:
+    """``valid[k, t]``: step t of sequence k belongs to its first episode (``done`` ``[K, T]``, read under "next");
+    the steps past the first done are masked."""
+    valid = torch.ones_like(done)
+    valid[:, 1:] = (~done[:, :-1]).cumprod(-1).bool()
+    return valid
 
 
 class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossModule):
@@ -308,7 +316,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         if self.base_weighting == "truncated":
             return log_rho.clamp(max=self.log_truncation).exp()
         if mask is None:
-            return _self_normalized_weights(log_rho)
+            return self_normalized_weights(log_rho)
         w = torch.softmax(log_rho.masked_fill(~mask, -math.inf), dim=0) * mask.sum(0)
         return torch.where(mask, w, torch.zeros_like(w))  # all-masked columns: 0, not nan
 
@@ -372,9 +380,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         owner = type(self).__name__
         reward = read(tensordict, ("next", keys.reward), owner).reshape(B, T)
         done = read(tensordict, ("next", keys.done), owner).reshape(B, T)
-        # valid[t]: step t belongs to the sequence's first episode
-        valid = torch.ones_like(done)
-        valid[:, 1:] = (~done[:, :-1]).cumprod(-1).bool()
+        valid = first_episode_steps(done)
         maskf = valid.to(reward.dtype)
         discount = self.gamma ** torch.arange(T, dtype=reward.dtype, device=reward.device)
 
@@ -481,7 +487,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         ``K rho(h) / sum rho(h)``, and the returns ``G_t`` (+ tail)."""
         log_rho = log_step_ratio.sum(-1, keepdim=True)
         if self.value_loss == "self_normalized":
-            weight = _self_normalized_weights(log_rho).expand_as(reward)
+            weight = self_normalized_weights(log_rho).expand_as(reward)
         else:
             weight = log_rho.clamp(max=0.0).exp().expand_as(reward)
         return weight, self._returns_to_go(reward, valid, tail)
