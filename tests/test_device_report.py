@@ -158,7 +158,8 @@ def test_a_part_past_the_budget_is_stopped_and_keeps_what_it_wrote(tmp_path, mon
 
 
 def test_the_wheels_are_the_versions_tested_here():
-    """bench/device_wheels.sh pins every wheel it carries to the version installed here, once each."""
+    """bench/device_wheels.sh pins every wheel it carries to its version in requirements/lock.txt (the one installed
+    here, which `make test` checks), once each."""
     script = ROOT / "bench" / "device_wheels.sh"
     assert subprocess.run(["bash", "-n", str(script)]).returncode == 0
     out = subprocess.run(["bash", str(script)], cwd=ROOT, env=dict(os.environ, PRINT_PINS="1", PYTHON=sys.executable),

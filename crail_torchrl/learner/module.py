@@ -104,7 +104,11 @@ class LearningModule:
     def _loss_terms(self, batch: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
         """The loss's output and the sum of the terms this module trains on (what ``compile`` compiles)."""
         out = self.loss(batch)
-        return out, sum(out[t] for t in self.terms(out))
+        terms = self.terms(out)
+        total: torch.Tensor = out[terms[0]]
+        for t in terms[1:]:  # left to right, as sum() adds them
+            total = total + out[t]
+        return out, total
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One gradient step on ``batch``; returns the loss terms and diagnostics (detached).
