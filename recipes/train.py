@@ -49,7 +49,7 @@ from torchrl.record.loggers import CSVLogger, get_logger  # noqa: E402
 
 from crail_torchrl.envs import make_env, resolve_task, scale_body_mass  # noqa: E402
 from crail_torchrl.learner import (  # noqa: E402
-    SEQUENCE_SAMPLERS, CRAIL, calibrate_values, make_replay_buffers, parse_module, returns_to_go, sample_sequences,
+    MIXING_SOURCES, SEQUENCE_SAMPLERS, CRAIL, calibrate_values, make_replay_buffers, parse_module, returns_to_go, sample_sequences,
     tail_horizon,
 )
 from crail_torchrl.learner.async_learners import BACKENDS, VERSION_KEY, AsyncLearners, resolve_groups  # noqa: E402
@@ -60,6 +60,8 @@ from crail_torchrl.learner.checkpoint import (  # noqa: E402
 from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_folder  # noqa: E402
 from crail_torchrl.learner.run_lock import check_run_folder_free, hold_run_folder  # noqa: E402
 from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy  # noqa: E402
+from crail_torchrl.networks import PRESETS  # noqa: E402
+from crail_torchrl.objectives import ARBITER_BOOTSTRAPS, ARBITER_SCALES  # noqa: E402
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg  # noqa: E402
 from crail_torchrl.ray_local import init_ray, keep_on_loopback  # noqa: E402
 from crail_torchrl.record import (  # noqa: E402
@@ -117,7 +119,7 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"compile must be true or false, got {cfg.compile!r}.")
     if cfg.eval.episodes < 0:
         raise ValueError(f"eval.episodes must be >= 0, got {cfg.eval.episodes!r}.")
-    for key in ("eval.stochastic_modules", "eval.video", "eval.video_modules"):
+    for key in ("eval.stochastic_modules", "eval.same_initial_states", "eval.video", "eval.video_modules"):
         if not isinstance(OmegaConf.select(cfg, key), bool):
             raise ValueError(f"{key} must be true or false, got {OmegaConf.select(cfg, key)!r}.")
     for key in ("eval.video_width", "eval.video_height"):
@@ -196,6 +198,23 @@ def validate(cfg: DictConfig) -> None:
             f"got {cfg.eval.max_episode_steps}: a calibration episode cut off earlier holds no return-to-go that "
             f"gamma={cfg.agent.gamma} discounts to 1 %; raise eval.max_episode_steps or lower agent.gamma."
         )
+    if cfg.agent.mixing_source not in MIXING_SOURCES:
+        raise ValueError(f"Unknown agent.mixing_source {cfg.agent.mixing_source!r}; valid: {list(MIXING_SOURCES)}.")
+    arbiter = cfg.agent.arbiter
+    for key, choices in (("bootstrap", ARBITER_BOOTSTRAPS), ("scale", ARBITER_SCALES), ("preset", tuple(PRESETS))):
+        if arbiter[key] not in choices:
+            raise ValueError(f"Unknown agent.arbiter.{key} {arbiter[key]!r}; valid: {list(choices)}.")
+    for key, least in (("num_qvalue_nets", 1), ("samples", 0)):
+        if isinstance(arbiter[key], bool) or not isinstance(arbiter[key], int) or arbiter[key] < least:
+            raise ValueError(f"agent.arbiter.{key} must be an integer >= {least}, got {arbiter[key]!r}.")
+    if not (isinstance(arbiter.gap_decay, (int, float)) and 0 <= arbiter.gap_decay < 1):
+        raise ValueError(f"agent.arbiter.gap_decay must be in [0, 1), got {arbiter.gap_decay!r}.")
+    if cfg.agent.mixing_source == "arbiter" and calibrate["every_frames"]:
+        raise ValueError("agent.calibrate.every_frames > 0 corrects each module's own V_i, but agent.mixing_source=arbiter "
+                         "scores every module with one critic: set agent.calibrate.every_frames=0 or agent.mixing_source=own.")
+    if cfg.agent.mixing_source == "arbiter" and cfg.learner.mode == "async":
+        raise ValueError("agent.mixing_source=arbiter needs learner.mode=sync: the arbiter trains in the learner's loop, "
+                         "beside every module; set learner.mode=sync or agent.mixing_source=own.")
     if calibrate["every_frames"] and cfg.learner.mode == "async":
         raise ValueError("agent.calibrate.every_frames > 0 needs learner.mode=sync: the async workers keep their own "
                          "copy of the mixture (their BC target), which would not see the offsets; set "
@@ -445,6 +464,7 @@ def build(cfg: DictConfig):
         seq_len=agent.seq_len, exploration_scale=agent.exploration_scale,
         lr={key.replace("_", "-"): value for key, value in agent.lr.items()},
         sac_kwargs={"num_qvalue_nets": agent.num_qvalue_nets}, mixing_value=agent.mixing_value,
+        mixing_source=agent.mixing_source, arbiter_kwargs=OmegaConf.to_container(agent.arbiter),
         reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation, "value_loss": exp.value_loss},
         max_grad_norm=({key.replace("_", "-"): value for key, value in agent.max_grad_norm.items()}
                        if isinstance(agent.max_grad_norm, DictConfig) else agent.max_grad_norm),
@@ -566,12 +586,16 @@ def mass_change_frame(cfg: DictConfig) -> int | None:
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
 def eval_rollouts(policy, env, episodes: int, max_steps: int,
-                  exploration: ExplorationType = ExplorationType.DETERMINISTIC, record=None) -> list[TensorDictBase]:
+                  exploration: ExplorationType = ExplorationType.DETERMINISTIC, record=None,
+                  seeds: list[int] | None = None) -> list[TensorDictBase]:
     """``episodes`` episodes of ``policy``, greedy by default. ``record(policy, exploration)``, if given,
-    runs the first episode instead (rendering it) and returns its rollout."""
+    runs the first episode instead (rendering it) and returns its rollout. ``seeds``: episode i starts
+    after ``env.set_seed(seeds[i])``, so that every policy given the same seeds starts from the same states."""
     out = []
     with set_exploration_type(exploration):
         for i in range(episodes):
+            if seeds is not None:
+                env.set_seed(seeds[i])
             if i == 0 and record is not None:
                 out.append(record(policy, exploration))
             else:
@@ -584,9 +608,17 @@ def mean_return(rollouts: list[TensorDictBase]) -> float:
 
 
 def evaluate(policy, env, episodes: int, max_steps: int, exploration: ExplorationType = ExplorationType.DETERMINISTIC,
-             record=None) -> float:
+             record=None, seeds: list[int] | None = None) -> float:
     """Mean return of ``policy`` over ``episodes`` episodes (paper: 10 per module), greedy by default."""
-    return mean_return(eval_rollouts(policy, env, episodes, max_steps, exploration, record))
+    return mean_return(eval_rollouts(policy, env, episodes, max_steps, exploration, record, seeds))
+
+
+def eval_seeds(cfg: DictConfig, episodes: int) -> list[int] | None:
+    """The evaluation env's seed for each episode with ``eval.same_initial_states`` (every policy of every
+    evaluation then starts its episode i from the same state), else ``None`` (the env's own sequence)."""
+    if not cfg.eval.get("same_initial_states", False):
+        return None
+    return [10_000 * (cfg.seed + 1) + 7 * k for k in range(episodes)]
 
 
 def value_calibration(crail: CRAIL, rollouts: dict[str, list[TensorDictBase]], gamma: float) -> dict[str, dict]:
@@ -601,6 +633,8 @@ def value_calibration(crail: CRAIL, rollouts: dict[str, list[TensorDictBase]], g
         values = crail.mixture.state_values(first)[..., i]
         g0 = [returns_to_go(td["next", "reward"], gamma)[0].item() for td in episodes]
         out[name] = {"value": values.mean().item(), "discounted_return": sum(g0) / len(g0)}
+        if crail.mixture.scorer is not None:  # the arbiter's score of the module's action at x_0, against the same G_0
+            out[name]["arbiter_value"] = crail.mixture.scorer.module_values(first)[..., i].mean().item()
     return out
 
 
@@ -610,8 +644,9 @@ def evaluate_baselines(env, cfg: DictConfig) -> dict[str, float]:
     spec = env.full_action_spec["action"]
     zero = FixedPolicy(lambda obs: torch.zeros(*obs.shape[:-1], spec.shape[-1], dtype=obs.dtype), spec)
     n, steps = max(cfg.eval.episodes, 3), cfg.eval.max_episode_steps
-    return {BASELINES[0]: evaluate(zero, env, n, steps),
-            BASELINES[1]: evaluate(UniformRandomPolicy(spec), env, n, steps, ExplorationType.RANDOM)}
+    seeds = eval_seeds(cfg, n)
+    return {BASELINES[0]: evaluate(zero, env, n, steps, seeds=seeds),
+            BASELINES[1]: evaluate(UniformRandomPolicy(spec), env, n, steps, ExplorationType.RANDOM, seeds=seeds)}
 
 
 def run_baselines(run_dir: Path, env, cfg: DictConfig) -> dict[str, float]:
@@ -648,13 +683,16 @@ def evaluate_all(crail: CRAIL, env, cfg: DictConfig, videos: EvalVideos | None =
         if videos is None or not videos.wants(name, single):
             return None
         return functools.partial(videos.record, name, step, "mixture" if single else name)
-    episodes = {name: eval_rollouts(m.actor, env, n, steps, record=record(name)) for name, m in crail.modules.items()}
+    seeds = eval_seeds(cfg, n)  # eval.same_initial_states: every policy below starts from the same states
+    episodes = {name: eval_rollouts(m.actor, env, n, steps, record=record(name), seeds=seeds)
+                for name, m in crail.modules.items()}
     out = {name: mean_return(eps) for name, eps in episodes.items()}
-    out["mixture"] = next(iter(out.values())) if single else evaluate(crail.mixture, env, n, steps, record=record("mixture"))
-    out["mixture_stochastic"] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM)
+    out["mixture"] = (next(iter(out.values())) if single
+                      else evaluate(crail.mixture, env, n, steps, record=record("mixture"), seeds=seeds))
+    out["mixture_stochastic"] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM, seeds=seeds)
     if cfg.eval.stochastic_modules:
         for name, m in crail.modules.items():
-            out[f"{name}/stochastic"] = evaluate(m.actor, env, n, steps, ExplorationType.RANDOM)
+            out[f"{name}/stochastic"] = evaluate(m.actor, env, n, steps, ExplorationType.RANDOM, seeds=seeds)
     return out, value_calibration(crail, episodes, cfg.agent.gamma)
 
 
@@ -1036,6 +1074,13 @@ def _run(cfg: DictConfig, allowed: dict) -> dict:
                     for name, terms in calibration.items():
                         for k, v in terms.items():
                             logger.log_scalar(f"calibration/{name}/{k}", v, step=step)
+                    # the calibration's env steps inform the method: they are frames, on the same axis
+                    spent = int(sum(terms["env_steps"] for terms in calibration.values()))
+                    counters["frames"] += spent
+                    counters["calibration_frames"] = counters.get("calibration_frames", 0) + spent
+                    step = counters["frames"]
+                    logger.log_scalar("train/calibration_frames", counters["calibration_frames"], step=step)
+                    bar.update(spent)
                     counters["next_calibration"] = (step // calibrate_every + 1) * calibrate_every
                     t_last = time.perf_counter()  # calibration time is not training time
                 if step >= counters["next_eval"] and cfg.eval.episodes > 0:
@@ -1054,6 +1099,8 @@ def _run(cfg: DictConfig, allowed: dict) -> dict:
                 bar.update(frames)
                 bar.set_postfix_str(_postfix(fps, latest_eval, modules, weights))
                 if out_of_time(cfg, counters):  # collector.max_seconds: the final evaluation and checkpoint follow
+                    break
+                if counters["frames"] >= total:  # calibration frames count towards collector.total_frames
                     break
     bar.close()
     if learners is not None:

@@ -4,13 +4,16 @@ from crail_torchrl.learner.acting import ActingPolicy
 from crail_torchrl.learner.async_learners import VERSION_KEY, AsyncLearners, LearnerError
 from crail_torchrl.learner.calibration import calibrate_values, returns_to_go, tail_horizon
 from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, CheckedReplayBuffer, make_replay_buffers, sample_sequences
-from crail_torchrl.learner.crail import CRAIL, DEFAULT_LR, PAPER_MODULES, grad_clips, parse_module, step_size, step_sizes
+from crail_torchrl.learner.crail import (
+    ARBITER_DEFAULTS, CRAIL, DEFAULT_LR, MIXING_SOURCES, PAPER_MODULES, grad_clips, parse_module, step_size, step_sizes,
+)
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
 from crail_torchrl.learner.window_sampler import EpisodeWindowSampler
 from crail_torchrl.learner.wiring import make_mixture
 
 __all__ = [
     "ALGORITHMS",
+    "ARBITER_DEFAULTS",
     "ActingPolicy",
     "AsyncLearners",
     "CRAIL",
@@ -19,6 +22,7 @@ __all__ = [
     "EpisodeWindowSampler",
     "LearnerError",
     "LearningModule",
+    "MIXING_SOURCES",
     "NonFiniteLossError",
     "PAPER_MODULES",
     "SEQUENCE_SAMPLERS",

@@ -92,7 +92,8 @@ def calibrate_values(crail: "CRAIL", env, episodes: int = 1, max_steps: int = 10
     :meth:`CRAIL.state_dict`.
 
     Returns:
-        name -> ``{"bias": b_i, "steps": the number of steps averaged}``.
+        name -> ``{"bias": b_i, "steps": the number of steps averaged, "env_steps": the env steps its episodes
+        took}``. Those env steps inform the method: a training loop counts them as frames (the recipe does).
 
     Raises:
         ValueError: when no module's episodes hold a usable step (episodes cut
@@ -101,6 +102,10 @@ def calibrate_values(crail: "CRAIL", env, episodes: int = 1, max_steps: int = 10
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}.")
+    if crail.mixture.scorer is not None:
+        raise ValueError("calibrated offsets correct each module's own V_i; this mixture's values come from its arbiter "
+                         "(mixing_source='arbiter'), which scores every module with one critic: calibrate only with "
+                         "mixing_source='own'.")
     horizon = tail_horizon(gamma, tolerance)
     mixture = crail.mixture
     out: dict[str, dict[str, float]] = {}
@@ -110,7 +115,7 @@ def calibrate_values(crail: "CRAIL", env, episodes: int = 1, max_steps: int = 10
                         for _ in range(episodes)]
         states = torch.cat([td.select(*mixture.in_keys, strict=False) for td in rollouts])
         bias, steps = value_bias(mixture.state_values(states)[..., i].cpu(), rollouts, gamma, horizon)
-        out[name] = {"bias": bias, "steps": float(steps)}
+        out[name] = {"bias": bias, "steps": float(steps), "env_steps": float(sum(td.numel() for td in rollouts))}
     if all(v["steps"] == 0 for v in out.values()):
         raise ValueError(
             f"no calibration step: every episode was cut off at max_steps={max_steps}, before the "

@@ -15,19 +15,25 @@ from crail_torchrl.learner.acting import ActingPolicy
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, compile_per_instance
 from crail_torchrl.modules import MixtureActor, StochasticActor, make_actor, make_critic
 from crail_torchrl.networks import PRESETS, RBF_LR, NormalizedRBF, fit_rbf_inputs
-from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
+from crail_torchrl.objectives import ArbiterLoss, DDPGBCLoss, ISReinforceLoss, SACBCLoss
 from crail_torchrl.utils import check_coef
 
-__all__ = ["CRAIL", "DEFAULT_LR", "PAPER_MODULES", "grad_clips", "parse_module", "step_size", "step_sizes"]
+__all__ = ["ARBITER_DEFAULTS", "CRAIL", "DEFAULT_LR", "MIXING_SOURCES", "PAPER_MODULES",
+           "grad_clips", "parse_module", "step_size", "step_sizes"]
 
 # section 4.1: {SAC, DPG, REINFORCE} x {NN, RBF}
 PAPER_MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "reinforce-rbf")
-_LEARNING = tuple(a for a in ALGORITHMS if a != "fixed")
+_LEARNING = tuple(a for a in ALGORITHMS if a not in ("fixed", "arbiter"))
+# where Eq. 2's values come from: each module's own V_i (the paper's) or one critic scoring every module
+MIXING_SOURCES = ("own", "arbiter")
+# the arbiter's defaults (ArbiterLoss): one (256, 256) Q head scoring each module's mean action
+ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "mixture", "scale": "none",
+                    "gap_decay": 0.99}
 # Adam step sizes (the paper gives none), by algorithm and, more specific, by
 # algorithm-approximator: a zero-initialised RBF readout moves by about lr per
 # update, so it needs a larger step than a network (docs/approximators.md).
 DEFAULT_LR = {
-    "sac": 3e-4, "sac2": 3e-4, "dpg": 1e-3, "reinforce": 1e-4, "fixed": 3e-3,
+    "sac": 3e-4, "sac2": 3e-4, "dpg": 1e-3, "reinforce": 1e-4, "fixed": 3e-3, "arbiter": 3e-4,
     **{f"{algorithm}-rbf": lr for algorithm, lr in RBF_LR.items()},
 }
 # the modern SAC module: torchrl's SAC recipe (two Q networks, squared TD error)
@@ -123,15 +129,19 @@ class CRAIL:
         bc_states (int, optional): at most this many states of each batch carry BC
             targets, drawn uniformly without replacement (the others are masked out
             of the BC term). ``None``: every state, as in the paper. Defaults to ``None``.
+        arbiter (LearningModule, optional): the critic that scores every module for the
+            mixture (``algorithm="arbiter"``, an :class:`~crail_torchrl.objectives.ArbiterLoss`);
+            :meth:`update` trains it on the transitions. Defaults to ``None`` (the paper's Eq. 2).
     """
 
     def __init__(
         self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int, compile: bool = False,
-        bc_states: int | None = None,
+        bc_states: int | None = None, arbiter: LearningModule | None = None,
     ) -> None:
         if bc_states is not None and (isinstance(bc_states, bool) or not isinstance(bc_states, int) or bc_states < 1):
             raise ValueError(f"bc_states must be None (every state) or an integer >= 1, got {bc_states!r}.")
         self.modules = {m.name: m for m in modules}
+        self.arbiter = arbiter  # the critic behind Eq. 2's values (mixing_source="arbiter"), trained on transitions
         self.mixture = mixture
         self.seq_len = int(seq_len)
         self.bc_states = bc_states
@@ -165,6 +175,8 @@ class CRAIL:
         sac_kwargs: Mapping | None = None,
         sac2_kwargs: Mapping | None = None,
         mixing_value: str = "soft",
+        mixing_source: str = "own",
+        arbiter_kwargs: Mapping | None = None,
         reinforce_kwargs: Mapping | None = None,
         fixed_value_preset: str = "NN",
         max_grad_norm: float | Mapping[str, float | None] | None = None,
@@ -202,7 +214,14 @@ class CRAIL:
             sac2_kwargs (mapping): extra ``SACBCLoss`` arguments of the ``sac2`` modules
                 (default: ``SAC2_DEFAULTS``, torchrl's SAC recipe).
             mixing_value (str): the V_i of SAC modules in Eq. 2: ``"soft"`` (with
-                the entropy bonus) or ``"no_entropy"`` (see ``SACBCLoss``).
+                the entropy bonus) or ``"no_entropy"`` (see ``SACBCLoss``); under
+                ``mixing_source="own"`` only.
+            mixing_source (str): where Eq. 2's values come from: ``"own"`` (each module's
+                own V_i, the paper's) or ``"arbiter"`` (one critic scores every module's
+                action, :class:`~crail_torchrl.objectives.ArbiterLoss`; docs/learner.md).
+            arbiter_kwargs (mapping): the arbiter's options over ``ARBITER_DEFAULTS``:
+                ``preset`` (its Q network), ``num_qvalue_nets``, ``samples``, ``bootstrap``,
+                ``scale``, ``gap_decay``; its step size is ``lr["arbiter"]``.
             reinforce_kwargs (mapping): extra ``ISReinforceLoss`` arguments
                 (``weighting``, ``truncation``, ``baseline``).
             max_grad_norm (float or mapping, optional): gradient-norm clipping: one
@@ -235,6 +254,14 @@ class CRAIL:
         check_coef("beta", beta)
         if seq_len < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len!r}.")
+        if mixing_source not in MIXING_SOURCES:
+            raise ValueError(f"Unknown mixing_source {mixing_source!r}; valid: {list(MIXING_SOURCES)}.")
+        unknown = sorted(set(arbiter_kwargs or {}) - set(ARBITER_DEFAULTS))
+        if unknown:
+            raise ValueError(f"Unknown arbiter options {unknown}; valid: {sorted(ARBITER_DEFAULTS)}.")
+        arbiter_kwargs = {**ARBITER_DEFAULTS, **(arbiter_kwargs or {})}
+        if str(arbiter_kwargs["preset"]).upper() not in PRESETS:
+            raise ValueError(f"Unknown arbiter preset {arbiter_kwargs['preset']!r}; valid: {sorted(PRESETS)}.")
         lrs = step_sizes(lr)
         clips = grad_clips(max_grad_norm)
         sac_kwargs = {"num_qvalue_nets": 1, "mixing_value": mixing_value, **(sac_kwargs or {})}
@@ -303,12 +330,25 @@ class CRAIL:
                 UserWarning,
                 stacklevel=2,
             )
+        arbiter = None
+        if mixing_source == "arbiter":
+            options = dict(arbiter_kwargs)
+            preset = str(options.pop("preset")).upper()
+            arbiter_loss = ArbiterLoss(make_critic(preset, "Q", obs_dim, act_dim), [m.actor for m in learning],
+                                       beta=beta, names=[m.name for m in learning], **options).to(device)
+            arbiter_loss.make_value_estimator(gamma=gamma)
+            arbiter = LearningModule(
+                "arbiter", "arbiter", arbiter_loss.qvalue_network, arbiter_loss,
+                torch.optim.Adam(arbiter_loss.parameters(), lr=step_size(lrs, "arbiter", preset), fused=True),
+                SoftUpdate(arbiter_loss, tau=tau), step_size(clips, "arbiter", preset), compile,
+            )
         mixture = MixtureActor(
             [m.actor for m in learning],
             [m.value_network for m in learning],
             beta=beta,
             mode=mode,
             names=[m.name for m in learning],
+            scorer=None if arbiter is None else arbiter.loss,
         ).to(device)  # its own state is the offsets b of Eq. 2; the components were moved with their losses
         bc_target = mixture.as_stepwise()
         for m in learning:
@@ -319,7 +359,7 @@ class CRAIL:
             # pi_selected, not the per-step mixture; CLIS's truncated ratio is pi_i / pi_selected (docs/losses.md)
             if m.data == "sequences" and (mode == "episodic" or m.loss.weighting.endswith("truncated")):
                 m.loss.set_keys(behaviour_log_prob="selected_log_prob")
-        return cls(learning, mixture, seq_len, compile, bc_states)
+        return cls(learning, mixture, seq_len, compile, bc_states, arbiter)
 
     # ------------------------------------------------------------------ training
     @property
@@ -334,8 +374,8 @@ class CRAIL:
                 m.loss.bc_coef = value
 
     def needs(self, data: str) -> bool:
-        """Whether any module trains on ``"transitions"`` or ``"sequences"``."""
-        return any(m.data == data for m in self.modules.values())
+        """Whether any module (or the arbiter) trains on ``"transitions"`` or ``"sequences"``."""
+        return any(m.data == data for m in self.modules.values()) or (self.arbiter is not None and data == "transitions")
 
     @property
     def has_rbf(self) -> bool:
@@ -385,6 +425,8 @@ class CRAIL:
             batch = transitions if module.data == "transitions" else sequences
             if batch is not None:
                 out[name] = self.update_module(name, batch)
+        if self.arbiter is not None and transitions is not None:  # after the modules: it scores their new actions
+            out["arbiter"] = self.arbiter.update(transitions)
         return out
 
     @overload
@@ -490,19 +532,30 @@ class CRAIL:
     def acting_policy(self) -> ActingPolicy:
         """The mixture, wrapped with every module's loss so that its parameters and buffers are all that
         pi_bar reads (the V_i of Eq. 2 included): the policy to give collectors that act in other processes."""
-        return ActingPolicy(self.mixture, {name: m.loss for name, m in self.modules.items()})
+        losses = {name: m.loss for name, m in self.modules.items()}
+        if self.arbiter is not None:
+            losses["arbiter"] = self.arbiter.loss
+        return ActingPolicy(self.mixture, losses)
 
     # --------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        return {"modules": {n: m.state_dict() for n, m in self.modules.items()}, "beta": self.mixture.beta,
-                "value_offsets": self.mixture.value_offsets_by_name()}
+        state = {"modules": {n: m.state_dict() for n, m in self.modules.items()}, "beta": self.mixture.beta,
+                 "value_offsets": self.mixture.value_offsets_by_name()}
+        if self.arbiter is not None:
+            state["arbiter"] = self.arbiter.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         names = sorted(state.get("modules", {}))
         if names != sorted(self.modules):
             raise ValueError(f"checkpoint holds modules {names}, this learner has {sorted(self.modules)}.")
+        if ("arbiter" in state) != (self.arbiter is not None):
+            raise ValueError(f"checkpoint {'holds' if 'arbiter' in state else 'holds no'} arbiter, this learner has "
+                             f"{'one' if self.arbiter is not None else 'none'} (mixing_source): build it as the run was.")
         for n, m in self.modules.items():
             m.load_state_dict(state["modules"][n])
+        if self.arbiter is not None:
+            self.arbiter.load_state_dict(state["arbiter"])
         self.mixture.beta = state["beta"]
         # b of Eq. 2; a checkpoint written before the offsets existed holds none: the paper's zeros
         self.mixture.set_value_offsets(state.get("value_offsets", [0.0] * self.mixture.num_components))

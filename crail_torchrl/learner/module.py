@@ -13,7 +13,8 @@ from torchrl.objectives import LossModule, SoftUpdate
 __all__ = ["ALGORITHMS", "LearningModule", "NonFiniteLossError", "compile_per_instance"]
 
 # algorithm -> which view of the replay data it trains on
-ALGORITHMS = {"sac": "transitions", "sac2": "transitions", "dpg": "transitions", "reinforce": "sequences", "fixed": "sequences"}
+ALGORITHMS = {"sac": "transitions", "sac2": "transitions", "dpg": "transitions", "reinforce": "sequences", "fixed": "sequences",
+              "arbiter": "transitions"}  # the arbiter: the one critic that scores every module (ArbiterLoss)
 
 
 def compile_per_instance(method: Any) -> Callable[..., Any]:
@@ -46,7 +47,8 @@ class LearningModule:
 
     Args:
         name (str): unique name, e.g. ``"sac_nn"``.
-        algorithm (str): ``"sac"`` (the paper's), ``"sac2"`` (modern SAC), ``"dpg"``, ``"reinforce"`` or ``"fixed"``.
+        algorithm (str): ``"sac"`` (the paper's), ``"sac2"`` (modern SAC), ``"dpg"``, ``"reinforce"``, ``"fixed"``,
+            or ``"arbiter"`` (the critic behind the mixing values, not a mixture component).
         actor: the module's policy (``dist_params``/``log_density``).
         loss (LossModule): ``SACBCLoss``, ``DDPGBCLoss`` or ``ISReinforceLoss``
             (a fixed controller uses ``ISReinforceLoss`` for its V only).

@@ -6,13 +6,14 @@ from typing import Mapping, Sequence
 from torchrl.objectives import LossModule
 
 from crail_torchrl.modules import MixtureActor
-from crail_torchrl.objectives import BehaviourCloningMixin
+from crail_torchrl.objectives import ArbiterLoss, BehaviourCloningMixin
 
 __all__ = ["make_mixture"]
 
 
 def make_mixture(
-    losses: Mapping[str, LossModule] | Sequence[LossModule], *, beta: float = 1.0, mode: str = "stepwise"
+    losses: Mapping[str, LossModule] | Sequence[LossModule], *, beta: float = 1.0, mode: str = "stepwise",
+    arbiter: ArbiterLoss | None = None,
 ) -> MixtureActor:
     """The mixture pi_bar of the losses' policies, set as the behaviour policy of every loss.
 
@@ -33,6 +34,10 @@ def make_mixture(
     Keyword Args:
         beta (float): the inverse temperature of Eq. 2, >= 0. Defaults to 1.
         mode (str): ``"stepwise"`` (Alg. 1) or ``"episodic"`` (Alg. 2).
+        arbiter (ArbiterLoss, optional): the source of Eq. 2's values (``mixing_source="arbiter"``):
+            one critic scoring every loss's actor, built over the same actors in the same order
+            and trained by you beside the losses (with a ``SoftUpdate``). ``None``: each loss's
+            own V_i, the paper's Eq. 2.
 
     Examples:
         >>> from torchrl.data import Bounded
@@ -58,9 +63,12 @@ def make_mixture(
                 f"make_mixture: loss {name!r} ({type(loss).__name__}) has no actor_network and state_value_network(); "
                 f"valid losses: SACBCLoss, DDPGBCLoss, ISReinforceLoss."
             )
+    actors = [loss.actor_network for loss in losses]
+    if arbiter is not None and (len(arbiter.actors) != len(actors) or any(a is not b for a, b in zip(arbiter.actors, actors))):
+        raise ValueError(f"make_mixture: the arbiter scores {len(arbiter.actors)} actors that are not the actors of the "
+                         f"losses {names}, in that order; build it with [loss.actor_network for loss in losses].")
     mixture = MixtureActor(
-        [loss.actor_network for loss in losses], [loss.state_value_network() for loss in losses],
-        beta=beta, mode=mode, names=names,
+        actors, [loss.state_value_network() for loss in losses], beta=beta, mode=mode, names=names, scorer=arbiter,
     )
     target = mixture.as_stepwise()
     for loss in losses:

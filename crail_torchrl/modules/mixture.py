@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -43,7 +43,10 @@ class MixtureActor(TensorDictModuleBase):
       ``b_i`` its entry of the buffer ``value_offsets`` (zeros, the paper's
       Eq. 2, unless set: :meth:`set_value_offsets`, for example by
       :func:`~crail_torchrl.learner.calibrate_values` with each module's
-      measured optimism).
+      measured optimism). With a ``scorer`` (an
+      :class:`~crail_torchrl.objectives.ArbiterLoss`), ``V(x)`` is instead the
+      scorer's ``mixing_values``: one critic's score of every component's
+      action, every component scored by the same estimator.
     - **Acting.** Under ``ExplorationType.RANDOM`` (a ``Collector``'s
       default) it samples a component ``i ~ alpha(.|x)`` and then
       ``u ~ pi_i(.|x)``. Otherwise it takes the most probable component and
@@ -74,7 +77,9 @@ class MixtureActor(TensorDictModuleBase):
         actors (sequence): M >= 1 actors with ``dist_params(td) -> (loc, scale)``
             (our ``StochasticActor``, ``DeterministicActor``, ``FixedPolicy``).
         values (sequence): M TensorDict modules writing ``value_key`` (V_i(x));
-            for a learning module, its loss's ``state_value_network()``.
+            for a learning module, its loss's ``state_value_network()``. With a
+            ``scorer`` they are each component's own value, kept for diagnostics
+            (:meth:`state_values`), and Eq. 2 reads the scorer.
 
     Keyword Args:
         beta (float): the inverse temperature, >= 0. Defaults to 1.
@@ -84,6 +89,9 @@ class MixtureActor(TensorDictModuleBase):
         component_key (str): defaults to ``"mixture_component"``.
         weights_key (str): defaults to ``"mixture_weights"``.
         values_key (str): defaults to ``"mixture_values"``.
+        scorer (optional): the source of Eq. 2's values instead of ``values``: an object with
+            ``mixing_values(td, locs, scales) -> [*batch, M]`` (from the components' pre-tanh
+            ``(loc, scale)``, ``[M, *batch, d]``) and a ``beta`` that follows this mixture's.
 
     Examples:
         >>> import torch
@@ -113,6 +121,7 @@ class MixtureActor(TensorDictModuleBase):
         component_key: str = "mixture_component",
         weights_key: str = "mixture_weights",
         values_key: str = "mixture_values",
+        scorer: Any = None,
     ):
         super().__init__()
         actors, values = list(actors), list(values)
@@ -146,6 +155,10 @@ class MixtureActor(TensorDictModuleBase):
         self.component_key = component_key
         self.weights_key = weights_key
         self.values_key = values_key
+        # the scorer is trained by its owner (the learner); a tuple keeps it out of the module registry
+        self._scorer = () if scorer is None else (scorer,)
+        if scorer is not None:
+            scorer.beta = self.beta
         in_keys = []
         for m in actors + values:
             in_keys += [k for k in m.in_keys if k not in in_keys]
@@ -169,6 +182,13 @@ class MixtureActor(TensorDictModuleBase):
     @beta.setter
     def beta(self, value: float) -> None:
         self._beta[0] = check_coef("beta", value)
+        if self.scorer is not None:  # its TD target follows the mixture's weights
+            self.scorer.beta = self._beta[0]
+
+    @property
+    def scorer(self) -> Any:
+        """The source of Eq. 2's values when it is not each component's own V_i (``None``: the paper's)."""
+        return self._scorer[0] if self._scorer else None
 
     def as_stepwise(self) -> "MixtureActor":
         """The same mixture (shared components and beta) in stepwise mode.
@@ -192,9 +212,18 @@ class MixtureActor(TensorDictModuleBase):
             out.append(td.get(self.value_key).reshape(tensordict.batch_size))
         return torch.stack(out, -1)
 
-    def mixing_values(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """V_i(x) - b_i, what Eq. 2 compares, shape ``[*batch, M]`` (``b = value_offsets``)."""
-        values = self.state_values(tensordict)
+    def mixing_values(
+        self, tensordict: TensorDictBase, params: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """V_i(x) - b_i, what Eq. 2 compares, shape ``[*batch, M]`` (``b = value_offsets``).
+
+        With a scorer, V_i(x) is its score of component i's action; ``params``, the components'
+        ``(locs, scales)`` of :meth:`components_params`, saves computing them again."""
+        if self.scorer is not None:
+            locs, scales = self.components_params(tensordict) if params is None else params
+            values = self.scorer.mixing_values(tensordict, locs, scales)
+        else:
+            values = self.state_values(tensordict)
         return values - self.value_offsets.to(values)
 
     def value_offsets_by_name(self) -> dict[str, float]:
@@ -224,9 +253,11 @@ class MixtureActor(TensorDictModuleBase):
             raise ValueError(f"value offsets must be finite numbers, got {dict(bad)}.")
         self.value_offsets.copy_(new)
 
-    def log_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
+    def log_weights(
+        self, tensordict: TensorDictBase, params: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> torch.Tensor:
         """log alpha(i|x) = log_softmax(beta * (V(x) - b)) (Eq. 2), shape ``[*batch, M]``."""
-        return torch.log_softmax(self.beta * self.mixing_values(tensordict), dim=-1)
+        return torch.log_softmax(self.beta * self.mixing_values(tensordict, params), dim=-1)
 
     @torch.no_grad()
     def components_params(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -240,8 +271,8 @@ class MixtureActor(TensorDictModuleBase):
 
     def log_prob(self, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
         """log pi_bar(u|x) = logsumexp_i(log alpha_i(x) + log pi_i(u|x)) (Eq. 1), shape ``[*batch]``."""
-        log_alpha = self.log_weights(tensordict)
         locs, scales = self.components_params(tensordict)
+        log_alpha = self.log_weights(tensordict, (locs, scales))
         return torch.logsumexp(log_alpha.movedim(-1, 0) + squashed_normal_log_prob(locs, scales, action), dim=0)
 
     @torch.no_grad()
@@ -249,7 +280,8 @@ class MixtureActor(TensorDictModuleBase):
         if self.check_inputs and not torch.compiler.is_compiling():  # a NaN state: named here, not in Categorical
             check_finite({k: tensordict.get(k, None) for k in self.in_keys}, type(self).__name__)
         explore = exploration_type() == ExplorationType.RANDOM
-        values = self.mixing_values(tensordict)  # [*B, M]
+        locs, scales = self.components_params(tensordict)  # [M, *B, d]
+        values = self.mixing_values(tensordict, (locs, scales))  # [*B, M]
         log_alpha = torch.log_softmax(self.beta * values, dim=-1)  # Eq. 2, as log_weights
         if explore:
             choice = torch.distributions.Categorical(logits=log_alpha).sample()
@@ -257,7 +289,6 @@ class MixtureActor(TensorDictModuleBase):
             choice = log_alpha.argmax(-1)
         if self.mode == "episodic":
             choice = self._keep_episode_choice(tensordict, choice)
-        locs, scales = self.components_params(tensordict)  # [M, *B, d]
         index = choice.unsqueeze(0).unsqueeze(-1).expand(1, *locs.shape[1:])
         loc, scale = locs.gather(0, index).squeeze(0), scales.gather(0, index).squeeze(0)
         action = squashed_normal_sample(loc, scale) if explore else torch.tanh(loc)

@@ -36,6 +36,7 @@ agent:
     dpg: 1.0e-3
     reinforce: 1.0e-4
     fixed: 3.0e-3            # the V of fixed controllers (returns of hundreds: docs/learner.md)
+    arbiter: 3.0e-4          # the arbiter's Q (mixing_source=arbiter)
     sac_rbf: 1.0e-2          # RBF readouts start at 0 and move by ~lr per update (docs/approximators.md)
     sac2_rbf: 1.0e-2
     dpg_rbf: 1.0e-3
@@ -45,10 +46,20 @@ agent:
                              # (docs/approximators.md); 0: never fit
   num_qvalue_nets: 1         # the paper's SAC has one Q network (sac2 modules always have two)
   mixing_value: soft         # V_i of SAC modules in Eq. 2: soft (the paper's) | no_entropy (soft V less
-                             # alpha * H / (1 - gamma); over-corrects early in training: docs/losses.md)
+                             # alpha * H / (1 - gamma); over-corrects early in training: docs/losses.md); own only
+  mixing_source: own         # where Eq. 2's values come from: own (each module's own V_i, the paper's) | arbiter
+                             # (one critic Q scores every module's action, trained on the buffer: docs/learner.md)
+  arbiter:                   # mixing_source=arbiter: its critic and how its scores become weights
+    preset: NN256            # its Q network: NN256 (256, 256) | NN (400, 300) | RBF | ...
+    num_qvalue_nets: 1       # Q heads; scores and targets take their minimum (pessimism) when > 1
+    samples: 0               # action draws per module scored (fixed draws); 0: each module's mean action
+    bootstrap: mixture       # TD target at x': mixture (sum_i alpha_i Q(x', a_i)) | max (max_i Q(x', a_i), as IBRL)
+    scale: none              # none: softmax(beta * Q) | gap: softmax(beta * (Q_i - mean_j Q_j) / running mean gap)
+    gap_decay: 0.99          # smoothing of the running gap per update (scale=gap)
   calibrate:                 # calibrated mixing values (docs/learner.md): every every_frames frames, each module acts
     every_frames: 0          # alone for `episodes` episodes on the evaluation env, and its bias b_i, the mean of
-    episodes: 1              # V_i(x_t) - G_t over them, is subtracted from its V_i in Eq. 2; 0: never (the paper's Eq. 2)
+    episodes: 1              # V_i(x_t) - G_t over them, is subtracted from its V_i in Eq. 2; 0: never (the paper's Eq. 2).
+                             # Those env steps count as frames (train/calibration_frames); mixing_source=own only
   weighting: per_decision_self_normalized  # REINFORCE importance weights (docs/losses.md): per-decision
                              # (each reward by the ratio up to its step) or per sequence (Eq. 4, the paper's),
                              # x multiple | truncated | self_normalized
@@ -97,6 +108,8 @@ eval:
   episodes: 1                # episodes per evaluation (10 in the paper and the experiment configs'
                              # documented commands; the short main job uses fewer)
   max_episode_steps: 1000
+  same_initial_states: false # true: episode i of every policy of every evaluation starts from one seeded state (the
+                             # like-for-like protocol, docs/results.md); false: the evaluation env's own sequence
   stochastic_modules: false  # also every module alone with its stochastic policy (eval/<module>/return_stochastic),
                              # the counterpart of the stochastic mixture; doubles the modules' evaluation time
   video: false               # a video of the first episode of every evaluation of the mixture (greedy), with the

@@ -1,0 +1,279 @@
+"""The arbiter: one critic that scores every module's action, so that Eq. 2 compares values of one estimator.
+
+Eq. 2 of the paper weighs the modules by ``softmax(beta * V_i(x))``, each V_i estimated by module i
+itself. Those estimates carry each estimator's own bias (DPG's Q(x, mu(x)) is optimistic, SAC's soft
+V holds an entropy bonus, REINFORCE's Monte Carlo V sees its window), so the softmax follows
+optimism. The arbiter replaces the V_i of Eq. 2 by one action-value critic's score of each module's
+action, every module scored by the same Q:
+
+    V_i(x) = E_{u ~ pi_i(.|x)} Q(x, u)            (here: Q at the mean action, or over fixed draws)
+
+Q is trained off-policy on the shared buffer with a TD target that follows the mixture at x':
+
+    y = r + gamma (1 - terminated) sum_i alpha_i(x') V_i'(x')     (bootstrap="mixture")
+    y = r + gamma (1 - terminated) max_i V_i'(x')                 (bootstrap="max", as IBRL)
+
+with V_i' scored by the target critic and alpha(x') the mixture's own weights. Q(x, u) is then the
+value of acting with u and following pi_bar after, and a softmax over it is an improvement step on
+pi_bar. The weights stay functions of the state alone, so the stored densities, the importance
+ratios and the BC term keep their meaning (docs/learner.md, "The arbiter").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.utils import NestedKey
+from tensordict.nn import TensorDictParams
+from torchrl.data import Composite
+from torchrl.objectives import LossModule, ValueEstimators
+from torchrl.objectives.utils import distance_loss
+from torchrl.objectives.value.functional import td0_return_estimate
+
+from crail_torchrl.utils import check_coef
+
+__all__ = ["ARBITER_BOOTSTRAPS", "ARBITER_SCALES", "ArbiterLoss"]
+
+ARBITER_BOOTSTRAPS = ("mixture", "max")
+ARBITER_SCALES = ("none", "gap")
+
+
+class ArbiterLoss(LossModule):
+    r"""Trains one critic Q(x, u) whose scores of the modules' actions are the mixing values of Eq. 2.
+
+    - **Scores.** ``module_values(td)`` is ``[*batch, M]``: ``Q(x, tanh(loc_i(x)))`` for every module
+      ``i`` (``samples=0``, the mean action; a DPG actor's or a fixed controller's own action), or the
+      mean over ``samples`` fixed standard-normal draws ``eps_k`` of ``Q(x, tanh(loc_i + scale_i eps_k))``
+      (common random numbers: the score stays a function of the state). With ``num_qvalue_nets > 1``
+      the heads' minimum (pessimism).
+    - **Mixing values** (what the softmax of Eq. 2 sees), ``mixing_values(td)``: the scores
+      (``scale="none"``), or their gaps to the mean score over the modules divided by a running mean
+      of the absolute gap (``scale="gap"``), so that ``beta`` is free of the reward scale.
+    - **Training** (``forward``): the TD(0) error of Q at the stored ``(x, u)`` against the target of
+      ``bootstrap`` (module docstring), the target critic's parameters updated by torchrl's
+      ``SoftUpdate``; ``loss_arbiter`` is the mean squared error (``loss_function``).
+
+    The loss reads its batch and writes nothing into it.
+
+    Args:
+        qvalue_network (TensorDictModule): ``Q(x, u)``, reading ``"observation"`` and ``"action"``
+            (``make_critic(preset, "Q", obs_dim, act_dim)``); its network takes both tensors.
+        actors (sequence): the M modules' actors, in mixture order, each with
+            ``dist_params(td) -> (loc, scale)`` in pre-tanh space (learning modules and fixed controllers).
+
+    Keyword Args:
+        beta (float): the inverse temperature of the weights in the target (the mixture's). Defaults to 1.
+        num_qvalue_nets (int): Q heads; scores and targets take their minimum. Defaults to 1.
+        samples (int): action draws per module (0: the mean action). Defaults to 0.
+        bootstrap (str): ``"mixture"`` or ``"max"``. Defaults to ``"mixture"``.
+        scale (str): ``"none"`` or ``"gap"``. Defaults to ``"none"``.
+        gap_decay (float): the running gap's smoothing per update, in [0, 1). Defaults to 0.99.
+        loss_function (str): torchrl's ``distance_loss`` name. Defaults to ``"l2"``.
+        names (sequence of str, optional): module names, for error messages.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from crail_torchrl.modules import make_actor, make_critic
+        >>> from crail_torchrl.objectives import ArbiterLoss
+        >>> spec = Bounded(-1.0, 1.0, (2,))
+        >>> actors = [make_actor("NN", "stochastic", 3, spec), make_actor("RBF", "deterministic", 3, spec)]
+        >>> arbiter = ArbiterLoss(make_critic("NN256", "Q", 3, 2), actors)
+        >>> arbiter.make_value_estimator(gamma=0.99)
+        >>> batch = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2) * 2 - 1,
+        ...     "next": {"observation": torch.randn(8, 3), "reward": torch.randn(8, 1),
+        ...              "done": torch.zeros(8, 1, dtype=torch.bool), "terminated": torch.zeros(8, 1, dtype=torch.bool)}}, [8])
+        >>> sorted(arbiter(batch).keys())
+        ['loss_arbiter', 'pred_value', 'target_value', 'value_gap']
+        >>> arbiter.module_values(batch).shape
+        torch.Size([8, 2])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """The keys the arbiter reads (``set_keys(reward=...)``).
+
+        Attributes:
+            action (NestedKey): the stored action u. Defaults to ``"action"``.
+            reward (NestedKey): under ``"next"``. Defaults to ``"reward"``.
+            terminated (NestedKey): under ``"next"``; no bootstrap where set. Defaults to ``"terminated"``.
+        """
+
+        action: NestedKey = "action"
+        reward: NestedKey = "reward"
+        terminated: NestedKey = "terminated"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    qvalue_network: TensorDictModule
+    qvalue_network_params: TensorDictParams
+    target_qvalue_network_params: TensorDictParams
+    out_keys = ["loss_arbiter", "pred_value", "target_value", "value_gap"]
+
+    def __init__(
+        self,
+        qvalue_network: TensorDictModule,
+        actors: Sequence[TensorDictModuleBase],
+        *,
+        beta: float = 1.0,
+        num_qvalue_nets: int = 1,
+        samples: int = 0,
+        bootstrap: str = "mixture",
+        scale: str = "none",
+        gap_decay: float = 0.99,
+        loss_function: str = "l2",
+        names: Sequence[str] | None = None,
+    ) -> None:
+        super().__init__()
+        actors = list(actors)
+        names = list(names) if names is not None else [f"module_{i}" for i in range(len(actors))]
+        if not actors:
+            raise ValueError("the arbiter scores at least one module's actor, got none.")
+        if len(names) != len(actors):
+            raise ValueError(f"got {len(actors)} actors and {len(names)} names {names}; give one name each.")
+        for name, actor in zip(names, actors):
+            if not hasattr(actor, "dist_params"):
+                raise TypeError(f"module {name!r}: the arbiter scores actors with dist_params(td) -> (loc, scale); "
+                                f"{type(actor).__name__} has none.")
+        if bootstrap not in ARBITER_BOOTSTRAPS:
+            raise ValueError(f"Unknown arbiter bootstrap {bootstrap!r}; valid: {list(ARBITER_BOOTSTRAPS)}.")
+        if scale not in ARBITER_SCALES:
+            raise ValueError(f"Unknown arbiter scale {scale!r}; valid: {list(ARBITER_SCALES)}.")
+        for key, value, least in (("num_qvalue_nets", num_qvalue_nets, 1), ("samples", samples, 0)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"arbiter {key} must be an integer >= {least}, got {value!r}.")
+        if not (isinstance(gap_decay, (int, float)) and 0 <= gap_decay < 1):
+            raise ValueError(f"arbiter gap_decay must be in [0, 1), got {gap_decay!r}.")
+        self.beta = check_coef("beta", beta)
+        self.num_qvalue_nets, self.samples, self.bootstrap, self.scale = num_qvalue_nets, samples, bootstrap, scale
+        self.gap_decay, self.loss_function, self.names = float(gap_decay), loss_function, names
+        # the actors belong to their modules: a ModuleList of them here would put their parameters in
+        # this loss's optimiser; a tuple is an attribute that nn.Module does not register
+        self._actors = tuple(actors)
+        self.convert_to_functional(
+            qvalue_network, "qvalue_network", expand_dim=num_qvalue_nets if num_qvalue_nets > 1 else None,
+            create_target_params=True,
+        )
+        act_dim = self._action_dim(actors[0], names[0])
+        noise = torch.randn(samples, act_dim, generator=torch.Generator().manual_seed(0)) if samples else torch.zeros(0, act_dim)
+        self.register_buffer("noise", noise)  # eps_k of the scores, fixed
+        self.register_buffer("gap", torch.zeros(()))  # running mean |V_i - mean_j V_j| (scale="gap"); 0: not yet seen
+        self.gamma: float | None = None
+
+    @staticmethod
+    def _action_dim(actor: TensorDictModuleBase, name: str) -> int:
+        spec = getattr(actor, "spec", None)
+        if isinstance(spec, Composite):
+            spec = spec.get("action", None)
+        if spec is None:
+            raise ValueError(f"module {name!r}: {type(actor).__name__} declares no action spec; the arbiter needs one.")
+        return int(spec.shape[-1])
+
+    @property
+    def actors(self) -> list[TensorDictModuleBase]:
+        return list(self._actors)
+
+    # ----------------------------------------------------------------- value estimator
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams: float) -> None:
+        """The TD(0) target of the module docstring; ``gamma`` is its one hyperparameter."""
+        value_type = self.default_value_estimator if value_type is None else value_type
+        if value_type != ValueEstimators.TD0:
+            raise NotImplementedError(f"the arbiter's target is TD(0) only, got {value_type}.")
+        unknown = sorted(set(hyperparams) - {"gamma"})
+        if unknown:
+            raise TypeError(f"unknown value-estimator arguments {unknown}; the arbiter takes gamma.")
+        gamma = hyperparams.get("gamma", 0.99)
+        if not 0 <= gamma <= 1:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma!r}.")
+        self.gamma = float(gamma)
+
+    # ------------------------------------------------------------------------- scores
+    def _q(self, params: TensorDictBase, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q of every head at (x, u), ``[H, *batch]``; ``action`` may carry leading dims over ``observation``'s."""
+        observation = observation.expand(*action.shape[:-1], observation.shape[-1])
+
+        def one(p: TensorDictBase) -> torch.Tensor:
+            with p.to_module(self.qvalue_network):
+                return self.qvalue_network.module(observation, action).squeeze(-1)
+
+        if self.num_qvalue_nets == 1:
+            return one(params).unsqueeze(0)
+        return torch.vmap(one)(params)
+
+    def actions(self, tensordict: TensorDictBase, locs: torch.Tensor | None = None,
+                scales: torch.Tensor | None = None) -> torch.Tensor:
+        """The scored actions ``[M, S, *batch, d]`` (S = max(samples, 1)), from the modules' ``(loc, scale)``
+        (``[M, *batch, d]``, computed when not given)."""
+        if locs is None or scales is None:
+            params = [a.dist_params(tensordict) for a in self.actors]
+            locs = torch.stack([p[0] for p in params])
+            scales = torch.stack([torch.as_tensor(p[1], dtype=p[0].dtype, device=p[0].device).expand_as(p[0])
+                                  for p in params])
+        if not self.samples:
+            return torch.tanh(locs).unsqueeze(1)
+        eps = self.noise.reshape(1, self.samples, *([1] * (locs.ndim - 2)), -1)
+        return torch.tanh(locs.unsqueeze(1) + scales.unsqueeze(1) * eps)
+
+    def _scores(self, params: TensorDictBase, tensordict: TensorDictBase, locs: torch.Tensor | None,
+                scales: torch.Tensor | None) -> torch.Tensor:
+        actions = self.actions(tensordict, locs, scales)  # [M, S, *B, d]
+        q = self._q(params, tensordict.get("observation"), actions)  # [H, M, S, *B]
+        return q.min(0).values.mean(1).movedim(0, -1)  # [*B, M]
+
+    @torch.no_grad()
+    def module_values(self, tensordict: TensorDictBase, locs: torch.Tensor | None = None,
+                      scales: torch.Tensor | None = None) -> torch.Tensor:
+        """V_i(x) = Q(x, a_i(x)) for every module, ``[*batch, M]``, with the online critic."""
+        return self._scores(self.qvalue_network_params, tensordict, locs, scales)
+
+    def normalize(self, values: torch.Tensor) -> torch.Tensor:
+        """Scores -> mixing values: unchanged (``scale="none"``) or gaps over the running gap (``"gap"``)."""
+        if self.scale == "none":
+            return values
+        gaps = values - values.mean(-1, keepdim=True)
+        return gaps / self.gap.clamp_min(1e-6) if self.gap > 0 else gaps
+
+    @torch.no_grad()
+    def mixing_values(self, tensordict: TensorDictBase, locs: torch.Tensor | None = None,
+                      scales: torch.Tensor | None = None) -> torch.Tensor:
+        """What Eq. 2's softmax sees, ``[*batch, M]``: ``alpha = softmax(beta * mixing_values)``."""
+        return self.normalize(self.module_values(tensordict, locs, scales))
+
+    # ----------------------------------------------------------------------- training
+    @torch.no_grad()
+    def target_value(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``y`` of the module docstring at every transition of ``tensordict``, ``[*batch]``."""
+        if self.gamma is None:
+            raise RuntimeError("call arbiter.make_value_estimator(gamma=...) before training it.")
+        nxt = tensordict.get("next")
+        target = self._scores(self.target_qvalue_network_params, nxt, None, None)  # V_i'(x'), [*B, M]
+        if self.bootstrap == "max":
+            next_value = target.max(-1).values
+        else:  # the mixture's own weights at x' (online critic, as the mixture acts)
+            weights = torch.softmax(self.beta * self.mixing_values(nxt), -1)
+            next_value = (weights * target).sum(-1)
+        keys = self.tensor_keys
+        reward = nxt.get(keys.reward).reshape(next_value.shape)
+        terminated = nxt.get(keys.terminated).reshape(next_value.shape)
+        return td0_return_estimate(self.gamma, next_value.unsqueeze(-1), reward.unsqueeze(-1),
+                                   terminated.unsqueeze(-1)).squeeze(-1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        target = self.target_value(tensordict)
+        pred = self._q(self.qvalue_network_params, tensordict.get("observation"), tensordict.get(self.tensor_keys.action))
+        loss = distance_loss(pred, target.expand_as(pred), self.loss_function).mean()
+        with torch.no_grad():
+            if self.scale == "gap":  # the running scale of the gaps at replay states
+                scores = self.module_values(tensordict)
+                gap = (scores - scores.mean(-1, keepdim=True)).abs().mean()
+                self.gap.copy_(torch.where(self.gap > 0, self.gap_decay * self.gap + (1 - self.gap_decay) * gap, gap))
+        return TensorDict(
+            {"loss_arbiter": loss, "pred_value": pred.detach().mean(), "target_value": target.mean(),
+             "value_gap": self.gap.clone()}, [],
+        )
+
