@@ -1067,7 +1067,8 @@ def _run(cfg: DictConfig, allowed: dict) -> dict:
                 fps, t_last = frames / (now - t_last), now
                 logger.log_scalar("train/fps", fps, step=step)
                 calibrate_every = cfg.agent.calibrate.every_frames
-                if calibrate_every and step >= learning_starts and step >= counters.get("next_calibration", calibrate_every):
+                if (calibrate_every and learning_starts <= step < total
+                        and step >= counters.get("next_calibration", calibrate_every)):  # none after the last batch
                     # b_i of Eq. 2: each module's measured optimism, set before the evaluation of the same step
                     calibration = calibrate_values(crail, eval_env, cfg.agent.calibrate.episodes,
                                                    cfg.eval.max_episode_steps, cfg.agent.gamma)

@@ -171,6 +171,10 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_p
         ("agent.calibrate.episodes=0", "agent.calibrate.episodes must be an integer >= 1, got 0"),
         ("agent.calibrate.every_frames=20", r"needs eval.max_episode_steps >= 459, got 10: a calibration episode"),
         ("device=mps", "Unsupported device 'mps'; valid devices"),
+        ("agent.mixing_source=theirs", r"Unknown agent.mixing_source 'theirs'; valid: \['own', 'arbiter'\]"),
+        ("agent.arbiter.bootstrap=td", r"Unknown agent.arbiter.bootstrap 'td'; valid: \['mixture', 'max', 'module'\]"),
+        ("agent.arbiter.samples=-2", "agent.arbiter.samples must be an integer >= 0, got -2"),
+        ("agent.arbiter.gap_decay=1.5", r"agent.arbiter.gap_decay must be in \[0, 1\), got 1.5"),
         pytest.param("device=cuda", "device='cuda' but torch.cuda.is_available\\(\\) is False",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")),
     ],
@@ -187,17 +191,28 @@ def test_calibrated_mixing_values_end_to_end(tmp_path, experiment):
     """agent.calibrate: each module's bias logged at every calibration, kept as b_i of Eq. 2 in the checkpoint;
     also in episodic mode with a stateful fixed controller (the CPG)."""
     modules = ["experiment.modules=[sac-rbf,dpg-nn]"] if experiment == "crail" else []
-    cfg = config(tmp_path, f"experiment={experiment}", *modules, "agent.calibrate.every_frames=20", "agent.gamma=0.5")
-    train.run(cfg)
+    cfg = config(tmp_path, f"experiment={experiment}", *modules, "agent.calibrate.every_frames=20", "agent.gamma=0.5",
+                 "collector.total_frames=100")
+    result = train.run(cfg)
     names = json.loads((tmp_path / "run.json").read_text())["modules"]
+    # the calibration's episodes are frames: each calibration runs every module for one 10-step episode
+    spent = scalar_rows(tmp_path, "train/calibration_frames")
+    calibrations = [s for s, _ in scalar_rows(tmp_path, f"calibration/{names[0]}/bias")]
+    assert [v for _, v in spent] == [10.0 * len(names) * (k + 1) for k in range(len(calibrations))]
+    assert [s for s, _ in spent] == [s + 10 * len(names) for s in calibrations]  # the axis moves on by them
+    if experiment == "crail":  # 2 modules, 20 env steps a calibration: 20 collected -> 40, 60 -> 80, 100
+        assert calibrations == [20, 60] and result["frames"] == 100  # none after the last batch
     last = {}
     for name in names:
         rows = scalar_rows(tmp_path, f"calibration/{name}/bias")
-        assert [s for s, _ in rows] == [20, 40] and all(math.isfinite(v) for _, v in rows)
-        assert [v for _, v in scalar_rows(tmp_path, f"calibration/{name}/steps")] == [4.0, 4.0]  # 10 - 7 + 1
+        assert [s for s, _ in rows] == calibrations and all(math.isfinite(v) for _, v in rows)
+        assert {v for _, v in scalar_rows(tmp_path, f"calibration/{name}/steps")} == {4.0}  # 10 - 7 + 1
+        assert {v for _, v in scalar_rows(tmp_path, f"calibration/{name}/env_steps")} == {10.0}
         last[name] = rows[-1][1]
     _, _, crail, transitions, _ = train.build(cfg)
     train.load_checkpoint(tmp_path, crail, transitions)
+    # the buffer holds what the collector collected; calibration steps only count
+    assert len(transitions) + spent[-1][1] == result["frames"]
     assert crail.mixture.value_offsets.tolist() == pytest.approx([last[n] for n in names], rel=1e-6)
     with pytest.raises(ValueError, match="agent.calibrate.every_frames > 0 needs learner.mode=sync"):
         train.run(config(tmp_path / "async", "experiment=crail", "agent.calibrate.every_frames=20", "agent.gamma=0.5",
@@ -314,3 +329,55 @@ def test_window_sampler_warning_names_the_missing_steps(tmp_path):
                  "agent.sequence_sampler=window")
     with pytest.warns(UserWarning, match=r"never updated: the window sampler needs agent.seq_len=100 stored steps and the run stored 40"):
         train.run(cfg)
+
+
+def test_arbiter_end_to_end_trains_logs_checkpoints_and_resumes(tmp_path):
+    """agent.mixing_source=arbiter: the arbiter trains in the loop, Eq. 2 reads its scores, every evaluation logs its
+    value beside the module's own; its state is in the checkpoint, a resumed run goes on from it; calibration and
+    the async learner are refused before anything is written."""
+    common = ["experiment=crail", "experiment.modules=[sac-rbf,dpg-nn]", "agent.mixing_source=arbiter",
+              "agent.arbiter.preset=BASE", "eval.same_initial_states=true"]
+    train.run(config(tmp_path, *common))
+    losses = scalar_rows(tmp_path, "loss/arbiter/loss_arbiter")
+    assert losses and all(math.isfinite(v) for _, v in losses)
+    names = json.loads((tmp_path / "run.json").read_text())["modules"]
+    for name in names:
+        assert [s for s, _ in scalar_rows(tmp_path, f"eval/{name}/arbiter_value")] == [20, 40]
+    cfg = config(tmp_path, *common, "collector.total_frames=60")
+    _, _, crail, transitions, _ = train.build(cfg)
+    train.load_checkpoint(tmp_path, crail, transitions)
+    saved = {k: v.clone() for k, v in crail.arbiter.loss.state_dict().items()}
+    updates = crail.arbiter.num_updates
+    assert updates > 0
+    # the mixture's weights are the softmax of the arbiter's scores, not of the modules' own V_i
+    states = transitions.sample(8)
+    torch.testing.assert_close(crail.mixture.log_weights(states).exp(),
+                               torch.softmax(crail.mixture.beta * crail.arbiter.loss.module_values(states), -1))
+    train.run(cfg)  # resumed: 40 more frames
+    _, _, resumed, transitions, _ = train.build(cfg)
+    train.load_checkpoint(tmp_path, resumed, transitions)
+    assert resumed.arbiter.num_updates > updates
+    assert any(not torch.equal(saved[k], v) for k, v in resumed.arbiter.loss.state_dict().items() if k in saved)
+    for override, message in (("agent.calibrate.every_frames=20", "agent.calibrate.every_frames > 0 corrects each "
+                               "module's own V_i, but agent.mixing_source=arbiter"),
+                              ("learner.mode=async", "agent.mixing_source=arbiter needs learner.mode=sync")):
+        run_dir = tmp_path / override.split("=")[0]
+        with pytest.raises(ValueError, match=message):
+            train.run(config(run_dir, *common, override, "eval.max_episode_steps=500"))
+        assert not run_dir.exists()
+
+
+def test_same_initial_states_start_every_policy_of_an_evaluation_alike(tmp_path):
+    cfg = config(tmp_path, "experiment=crail", "eval.same_initial_states=true", "eval.episodes=3")
+    _, env, _, _, _ = train.build(cfg)  # the evaluation env
+    seeds = train.eval_seeds(cfg, 3)
+    assert seeds is not None and len(set(seeds)) == 3
+    spec = env.full_action_spec["action"]
+    zero = train.FixedPolicy(lambda obs: torch.zeros(*obs.shape[:-1], spec.shape[-1]), spec)
+    first = [td["observation"][0] for td in train.eval_rollouts(zero, env, 3, 5, seeds=seeds)]
+    again = [td["observation"][0] for td in train.eval_rollouts(train.UniformRandomPolicy(spec), env, 3, 5, seeds=seeds)]
+    assert all(torch.equal(a, b) for a, b in zip(first, again))  # the same three initial states, in order
+    assert not torch.equal(first[0], first[1])
+    unseeded = [td["observation"][0] for td in train.eval_rollouts(zero, env, 3, 5)]
+    assert not all(torch.equal(a, b) for a, b in zip(first, unseeded))
+    assert train.eval_seeds(config(tmp_path, "experiment=crail"), 3) is None

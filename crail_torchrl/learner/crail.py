@@ -27,7 +27,7 @@ _LEARNING = tuple(a for a in ALGORITHMS if a not in ("fixed", "arbiter"))
 # where Eq. 2's values come from: each module's own V_i (the paper's) or one critic scoring every module
 MIXING_SOURCES = ("own", "arbiter")
 # the arbiter's defaults (ArbiterLoss): one (256, 256) Q head scoring each module's mean action
-ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "mixture", "scale": "none",
+ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "module", "scale": "none",
                     "gap_decay": 0.99}
 # Adam step sizes (the paper gives none), by algorithm and, more specific, by
 # algorithm-approximator: a zero-initialised RBF readout moves by about lr per
@@ -334,7 +334,8 @@ class CRAIL:
         if mixing_source == "arbiter":
             options = dict(arbiter_kwargs)
             preset = str(options.pop("preset")).upper()
-            arbiter_loss = ArbiterLoss(make_critic(preset, "Q", obs_dim, act_dim), [m.actor for m in learning],
+            outputs = len(learning) if options["bootstrap"] == "module" else 1
+            arbiter_loss = ArbiterLoss(make_critic(preset, "Q", obs_dim, act_dim, outputs=outputs), [m.actor for m in learning],
                                        beta=beta, names=[m.name for m in learning], **options).to(device)
             arbiter_loss.make_value_estimator(gamma=gamma)
             arbiter = LearningModule(

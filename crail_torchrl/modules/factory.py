@@ -44,13 +44,16 @@ def make_actor(
 
 
 def make_critic(
-    preset: str | ApproximatorSpec, role: str, obs_dim: int, action_dim: int | None = None
+    preset: str | ApproximatorSpec, role: str, obs_dim: int, action_dim: int | None = None, *, outputs: int = 1
 ) -> StateValueCritic | ActionValueCritic:
-    """``V(x)`` (``role="V"``) or ``Q(x, u)`` (``role="Q"``, needs ``action_dim``) from ``preset``."""
+    """``V(x)`` (``role="V"``) or ``Q(x, u)`` (``role="Q"``, needs ``action_dim``) from ``preset``, with
+    ``outputs`` values (one per head, for example one per module for the arbiter's ``bootstrap="module"``)."""
+    if isinstance(outputs, bool) or not isinstance(outputs, int) or outputs < 1:
+        raise ValueError(f"outputs must be an integer >= 1, got {outputs!r}.")
     if role == "V":
-        return StateValueCritic(make_approximator(preset, "V", obs_dim, 1))
+        return StateValueCritic(make_approximator(preset, "V", obs_dim, outputs))
     if role == "Q":
         if action_dim is None:
             raise ValueError("role='Q' needs action_dim.")
-        return ActionValueCritic(make_approximator(preset, "Q", obs_dim + action_dim, 1))
+        return ActionValueCritic(make_approximator(preset, "Q", obs_dim + action_dim, outputs))
     raise ValueError(f"Unknown critic role {role!r}; valid roles: ['V', 'Q'].")

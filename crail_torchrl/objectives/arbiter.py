@@ -12,11 +12,16 @@ Q is trained off-policy on the shared buffer with a TD target that follows the m
 
     y = r + gamma (1 - terminated) sum_i alpha_i(x') V_i'(x')     (bootstrap="mixture")
     y = r + gamma (1 - terminated) max_i V_i'(x')                 (bootstrap="max", as IBRL)
+    y_i = r + gamma (1 - terminated) V_i'(x'), one head Q_i each  (bootstrap="module")
 
-with V_i' scored by the target critic and alpha(x') the mixture's own weights. Q(x, u) is then the
-value of acting with u and following pi_bar after, and a softmax over it is an improvement step on
-pi_bar. The weights stay functions of the state alone, so the stored densities, the importance
-ratios and the BC term keep their meaning (docs/learner.md, "The arbiter").
+with V_i' scored by the target critic and alpha(x') the mixture's own weights. Under "mixture",
+Q(x, u) is the value of acting with u and following pi_bar after, and a softmax over it is an
+improvement step on pi_bar; its gaps between modules are one step's advantages. Under "module",
+the critic has one output per module and head i evaluates module i's own policy (TD(0) with module
+i's action at x', as a deterministic-policy critic is trained off-policy): V_i(x) = Q_i(x, a_i(x))
+is the return of following module i, every module evaluated by the same estimator on the same data.
+The weights stay functions of the state alone, so the stored densities, the importance ratios and
+the BC term keep their meaning (docs/learner.md, "The arbiter").
 """
 from __future__ import annotations
 
@@ -37,7 +42,7 @@ from crail_torchrl.utils import check_coef
 
 __all__ = ["ARBITER_BOOTSTRAPS", "ARBITER_SCALES", "ArbiterLoss"]
 
-ARBITER_BOOTSTRAPS = ("mixture", "max")
+ARBITER_BOOTSTRAPS = ("mixture", "max", "module")
 ARBITER_SCALES = ("none", "gap")
 
 
@@ -48,7 +53,7 @@ class ArbiterLoss(LossModule):
       ``i`` (``samples=0``, the mean action; a DPG actor's or a fixed controller's own action), or the
       mean over ``samples`` fixed standard-normal draws ``eps_k`` of ``Q(x, tanh(loc_i + scale_i eps_k))``
       (common random numbers: the score stays a function of the state). With ``num_qvalue_nets > 1``
-      the heads' minimum (pessimism).
+      the nets' minimum (pessimism). Under ``bootstrap="module"`` module i is scored by output i.
     - **Mixing values** (what the softmax of Eq. 2 sees), ``mixing_values(td)``: the scores
       (``scale="none"``), or their gaps to the mean score over the modules divided by a running mean
       of the absolute gap (``scale="gap"``), so that ``beta`` is free of the reward scale.
@@ -60,15 +65,16 @@ class ArbiterLoss(LossModule):
 
     Args:
         qvalue_network (TensorDictModule): ``Q(x, u)``, reading ``"observation"`` and ``"action"``
-            (``make_critic(preset, "Q", obs_dim, act_dim)``); its network takes both tensors.
+            (``make_critic(preset, "Q", obs_dim, act_dim)``); its network takes both tensors and has one
+            output, or one per module under ``bootstrap="module"`` (``make_critic(..., outputs=M)``).
         actors (sequence): the M modules' actors, in mixture order, each with
             ``dist_params(td) -> (loc, scale)`` in pre-tanh space (learning modules and fixed controllers).
 
     Keyword Args:
         beta (float): the inverse temperature of the weights in the target (the mixture's). Defaults to 1.
-        num_qvalue_nets (int): Q heads; scores and targets take their minimum. Defaults to 1.
+        num_qvalue_nets (int): Q networks (vmapped); scores and targets take their minimum. Defaults to 1.
         samples (int): action draws per module (0: the mean action). Defaults to 0.
-        bootstrap (str): ``"mixture"`` or ``"max"``. Defaults to ``"mixture"``.
+        bootstrap (str): ``"module"``, ``"mixture"`` or ``"max"``. Defaults to ``"module"``.
         scale (str): ``"none"`` or ``"gap"``. Defaults to ``"none"``.
         gap_decay (float): the running gap's smoothing per update, in [0, 1). Defaults to 0.99.
         loss_function (str): torchrl's ``distance_loss`` name. Defaults to ``"l2"``.
@@ -82,7 +88,7 @@ class ArbiterLoss(LossModule):
         >>> from crail_torchrl.objectives import ArbiterLoss
         >>> spec = Bounded(-1.0, 1.0, (2,))
         >>> actors = [make_actor("NN", "stochastic", 3, spec), make_actor("RBF", "deterministic", 3, spec)]
-        >>> arbiter = ArbiterLoss(make_critic("NN256", "Q", 3, 2), actors)
+        >>> arbiter = ArbiterLoss(make_critic("NN256", "Q", 3, 2, outputs=2), actors)
         >>> arbiter.make_value_estimator(gamma=0.99)
         >>> batch = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2) * 2 - 1,
         ...     "next": {"observation": torch.randn(8, 3), "reward": torch.randn(8, 1),
@@ -123,7 +129,7 @@ class ArbiterLoss(LossModule):
         beta: float = 1.0,
         num_qvalue_nets: int = 1,
         samples: int = 0,
-        bootstrap: str = "mixture",
+        bootstrap: str = "module",
         scale: str = "none",
         gap_decay: float = 0.99,
         loss_function: str = "l2",
@@ -155,6 +161,11 @@ class ArbiterLoss(LossModule):
         # the actors belong to their modules: a ModuleList of them here would put their parameters in
         # this loss's optimiser; a tuple is an attribute that nn.Module does not register
         self._actors = tuple(actors)
+        outputs = self._outputs(qvalue_network)
+        wanted = len(actors) if bootstrap == "module" else 1
+        if outputs is not None and outputs != wanted:
+            raise ValueError(f"bootstrap={bootstrap!r} needs a Q network with {wanted} output(s) (one per module "
+                             f"under 'module', else one), got {outputs}: make_critic(..., outputs={wanted}).")
         self.convert_to_functional(
             qvalue_network, "qvalue_network", expand_dim=num_qvalue_nets if num_qvalue_nets > 1 else None,
             create_target_params=True,
@@ -164,6 +175,12 @@ class ArbiterLoss(LossModule):
         self.register_buffer("noise", noise)  # eps_k of the scores, fixed
         self.register_buffer("gap", torch.zeros(()))  # running mean |V_i - mean_j V_j| (scale="gap"); 0: not yet seen
         self.gamma: float | None = None
+
+    @staticmethod
+    def _outputs(qvalue_network: TensorDictModule) -> int | None:
+        """The Q network's output size, read from its last linear layer (``None`` when it has none)."""
+        linear = [m for m in qvalue_network.modules() if isinstance(m, torch.nn.Linear)]
+        return linear[-1].out_features if linear else None
 
     @staticmethod
     def _action_dim(actor: TensorDictModuleBase, name: str) -> int:
@@ -194,12 +211,15 @@ class ArbiterLoss(LossModule):
 
     # ------------------------------------------------------------------------- scores
     def _q(self, params: TensorDictBase, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Q of every head at (x, u), ``[H, *batch]``; ``action`` may carry leading dims over ``observation``'s."""
+        """Q of every net at (x, u), ``[H, *batch, K]`` (K outputs); ``action`` may carry leading dims over
+        ``observation``'s."""
         observation = observation.expand(*action.shape[:-1], observation.shape[-1])
 
         def one(p: TensorDictBase) -> torch.Tensor:
-            with p.to_module(self.qvalue_network):
-                return self.qvalue_network.module(observation, action).squeeze(-1)
+            # a functional call, not p.to_module: to_module turns the target's plain tensors into
+            # parameters that require grad (tensordict 0.14), and the target must stay a constant
+            flat = dict(p.get("module").flatten_keys(".").items())
+            return torch.func.functional_call(self.qvalue_network.module, flat, (observation, action))
 
         if self.num_qvalue_nets == 1:
             return one(params).unsqueeze(0)
@@ -222,8 +242,11 @@ class ArbiterLoss(LossModule):
     def _scores(self, params: TensorDictBase, tensordict: TensorDictBase, locs: torch.Tensor | None,
                 scales: torch.Tensor | None) -> torch.Tensor:
         actions = self.actions(tensordict, locs, scales)  # [M, S, *B, d]
-        q = self._q(params, tensordict.get("observation"), actions)  # [H, M, S, *B]
-        return q.min(0).values.mean(1).movedim(0, -1)  # [*B, M]
+        q = self._q(params, tensordict.get("observation"), actions).min(0).values  # [M, S, *B, K]
+        if self.bootstrap == "module":  # module i by output i
+            index = torch.arange(q.shape[0], device=q.device).reshape(-1, *([1] * (q.ndim - 1)))
+            q = q.gather(-1, index.expand(*q.shape[:-1], 1))
+        return q.squeeze(-1).mean(1).movedim(0, -1)  # [*B, M]
 
     @torch.no_grad()
     def module_values(self, tensordict: TensorDictBase, locs: torch.Tensor | None = None,
@@ -247,26 +270,29 @@ class ArbiterLoss(LossModule):
     # ----------------------------------------------------------------------- training
     @torch.no_grad()
     def target_value(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``y`` of the module docstring at every transition of ``tensordict``, ``[*batch]``."""
+        """``y`` of the module docstring at every transition of ``tensordict``: ``[*batch, 1]``, or
+        ``[*batch, M]`` (one per module) under ``bootstrap="module"``."""
         if self.gamma is None:
             raise RuntimeError("call arbiter.make_value_estimator(gamma=...) before training it.")
         nxt = tensordict.get("next")
         target = self._scores(self.target_qvalue_network_params, nxt, None, None)  # V_i'(x'), [*B, M]
-        if self.bootstrap == "max":
-            next_value = target.max(-1).values
+        if self.bootstrap == "module":  # each head follows its own module
+            next_value = target
+        elif self.bootstrap == "max":
+            next_value = target.max(-1, keepdim=True).values
         else:  # the mixture's own weights at x' (online critic, as the mixture acts)
             weights = torch.softmax(self.beta * self.mixing_values(nxt), -1)
-            next_value = (weights * target).sum(-1)
+            next_value = (weights * target).sum(-1, keepdim=True)
         keys = self.tensor_keys
-        reward = nxt.get(keys.reward).reshape(next_value.shape)
-        terminated = nxt.get(keys.terminated).reshape(next_value.shape)
-        return td0_return_estimate(self.gamma, next_value.unsqueeze(-1), reward.unsqueeze(-1),
-                                   terminated.unsqueeze(-1)).squeeze(-1)
+        shape = (*next_value.shape[:-1], 1)
+        reward = nxt.get(keys.reward).reshape(shape).to(next_value.dtype).expand_as(next_value)
+        terminated = nxt.get(keys.terminated).reshape(shape).expand_as(next_value)
+        return td0_return_estimate(self.gamma, next_value, reward, terminated)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         target = self.target_value(tensordict)
         pred = self._q(self.qvalue_network_params, tensordict.get("observation"), tensordict.get(self.tensor_keys.action))
-        loss = distance_loss(pred, target.expand_as(pred), self.loss_function).mean()
+        loss = distance_loss(pred, target.expand_as(pred), self.loss_function).mean()  # every net, every output
         with torch.no_grad():
             if self.scale == "gap":  # the running scale of the gaps at replay states
                 scores = self.module_values(tensordict)

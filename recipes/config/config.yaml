@@ -53,7 +53,7 @@ agent:
     preset: NN256            # its Q network: NN256 (256, 256) | NN (400, 300) | RBF | ...
     num_qvalue_nets: 1       # Q heads; scores and targets take their minimum (pessimism) when > 1
     samples: 0               # action draws per module scored (fixed draws); 0: each module's mean action
-    bootstrap: mixture       # TD target at x': mixture (sum_i alpha_i Q(x', a_i)) | max (max_i Q(x', a_i), as IBRL)
+    bootstrap: module        # TD target at x': mixture (sum_i alpha_i Q(x', a_i)) | max (max_i Q(x', a_i), as IBRL) | module (head i: Q_i(x', a_i), module i's own return)
     scale: none              # none: softmax(beta * Q) | gap: softmax(beta * (Q_i - mean_j Q_j) / running mean gap)
     gap_decay: 0.99          # smoothing of the running gap per update (scale=gap)
   calibrate:                 # calibrated mixing values (docs/learner.md): every every_frames frames, each module acts
