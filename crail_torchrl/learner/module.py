@@ -1,7 +1,6 @@
 """One CRAIL learning module: its actor, its loss, its optimiser and its target updater."""
 from __future__ import annotations
 
-import types
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -9,6 +8,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives import LossModule, SoftUpdate
+
+from crail_torchrl.compat import own_code
 
 __all__ = ["ALGORITHMS", "LearningModule", "NonFiniteLossError", "compile_per_instance"]
 
@@ -25,9 +26,7 @@ def compile_per_instance(method: Any) -> Callable[..., Any]:
     limit (8), after which it silently runs eagerly. A copy of the code object
     gives each instance its own cache.
     """
-    f = method.__func__
-    own = types.FunctionType(f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__)
-    return torch.compile(types.MethodType(own, method.__self__))
+    return torch.compile(own_code(method))
 
 
 class NonFiniteLossError(FloatingPointError):

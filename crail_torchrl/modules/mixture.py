@@ -12,6 +12,7 @@ from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from crail_torchrl.compat import set_unregistered
 from crail_torchrl.modules.densities import squashed_normal_log_prob, squashed_normal_sample
 from crail_torchrl.utils import check_coef, check_finite
 
@@ -142,11 +143,11 @@ class MixtureActor(TensorDictModuleBase):
                     f"{names[0]!r} has {_describe(specs[0])} and {name!r} has {_describe(spec)}."
                 )
         # beta lives in a one-element list that as_stepwise() views share
-        self.__dict__["_beta"] = [check_coef("beta", beta)]
+        set_unregistered(self, "_beta", [check_coef("beta", beta)])
         # Kept out of the module registry: the components belong to their
         # learning modules (and losses), not to the behaviour policy.
-        self.__dict__["actors"] = actors
-        self.__dict__["values"] = values
+        set_unregistered(self, "actors", actors)
+        set_unregistered(self, "values", values)
         self.names = names
         self.mode = mode
         self.check_inputs = True  # forward checks that its inputs are finite (one device sync a call)

@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Iterator, Sequence
+from typing import Sequence
 
 import torch
 from torch import nn
+
+from crail_torchrl.compat import functional_networks
 
 __all__ = [
     "DEFAULT_INPUT_QUANTILE",
@@ -303,24 +305,6 @@ class NormalizedRBF(nn.Module):
         return f"in_features={self.in_features}, out_features={self.out_features}, num_bases={self.num_bases}"
 
 
-def _functional_networks(module: nn.Module) -> Iterator[tuple[str, nn.Module, list[Any]]]:
-    """``(name, network, [param tensordicts])`` of a torchrl ``LossModule``; nothing for other modules.
-
-    A loss keeps each network's parameters and buffers in ``<name>_params``
-    (and its target copy in ``target_<name>_params``), cloned and expanded
-    for ensembles of Q networks; the network object itself holds stale copies.
-    """
-    for name, net in vars(module).items():
-        params = module._modules.get(f"{name}_params") if isinstance(net, nn.Module) else None
-        if params is None:
-            continue
-        tds = [params]
-        target = module._modules.get(f"target_{name}_params")
-        if target is not None:
-            tds.append(target)
-        yield name, net, tds
-
-
 @torch.no_grad()
 def fit_rbf_inputs(
     module: nn.Module,
@@ -408,7 +392,7 @@ def fit_rbf_inputs(
         return loc, scale
 
     for owner, loss in module.named_modules():  # losses, at the root or inside
-        for name, net, tds in _functional_networks(loss):
+        for name, net, tds in functional_networks(loss):
             name = f"{owner}.{name}" if owner else name
             for path, sub in net.named_modules():
                 if not isinstance(sub, NormalizedRBF):

@@ -32,6 +32,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from crail_torchrl.compat import AssignmentHook, get_unregistered, set_unregistered
 from crail_torchrl.modules.densities import ACTION_EPS, squashed_normal_log_prob
 from crail_torchrl.utils import check_coef
 
@@ -39,7 +40,7 @@ __all__ = ["BehaviourCloningMixin", "actor_log_density", "actor_log_density_and_
 
 
 def _refresh_bc_active(loss: BehaviourCloningMixin, incompatible_keys: Any) -> None:
-    loss.__dict__["_bc_active"] = loss.bc_coef.item() > 0  # bc_coef was restored in place
+    set_unregistered(loss, "_bc_active", loss.bc_coef.item() > 0)  # bc_coef was restored in place
 
 
 def _keep_bc_coef_if_absent(loss: BehaviourCloningMixin, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
@@ -76,7 +77,7 @@ def actor_log_density_and_params(
 if TYPE_CHECKING:  # what the mixin reads from the LossModule it is mixed into
     from torchrl.objectives import LossModule as _LossBase
 else:
-    _LossBase = object
+    _LossBase = AssignmentHook  # an nn.Module at run time; mypy reads the LossModule it is mixed into
 
 
 class BehaviourCloningMixin(_LossBase):
@@ -97,7 +98,7 @@ class BehaviourCloningMixin(_LossBase):
 
     def _init_bc(self, bc_coef: float, behaviour_policy: TensorDictModuleBase | None, bc_num_samples: int) -> None:
         self.register_buffer("bc_coef", torch.tensor(check_coef("bc_coef", bc_coef)))
-        self.__dict__["_bc_active"] = self.bc_coef.item() > 0
+        set_unregistered(self, "_bc_active", self.bc_coef.item() > 0)
         self.register_load_state_dict_post_hook(_refresh_bc_active)
         self.register_load_state_dict_pre_hook(_keep_bc_coef_if_absent)
         if int(bc_num_samples) < 1:
@@ -105,19 +106,19 @@ class BehaviourCloningMixin(_LossBase):
         self.bc_num_samples = int(bc_num_samples)
         self.set_behaviour_policy(behaviour_policy)
 
-    def __setattr__(self, name: str, value: Any) -> None:
+    def _assign(self, name: str, value: Any) -> tuple[bool, Any]:
         if name == "behaviour_policy":  # a module assigned here must not become a submodule of the loss
             self.set_behaviour_policy(value)
-            return
-        if name == "bc_coef" and "bc_coef" in self.__dict__.get("_buffers", {}):
+            return True, value
+        if name == "bc_coef" and "bc_coef" in get_unregistered(self, "_buffers", {}):
             value = check_coef("bc_coef", value.item() if torch.is_tensor(value) else value)
-            self.__dict__["_bc_active"] = value > 0
-        super().__setattr__(name, value)
+            set_unregistered(self, "_bc_active", value > 0)
+        return False, value
 
     @property
     def bc_active(self) -> bool:
         """Whether ``bc_coef`` > 0: the BC term is computed (a Python bool, read without a device sync)."""
-        return self.__dict__.get("_bc_active", False)
+        return get_unregistered(self, "_bc_active", False)
 
     @property
     def behaviour_policy(self) -> TensorDictModuleBase | None:
@@ -126,7 +127,7 @@ class BehaviourCloningMixin(_LossBase):
         Assign it (``loss.behaviour_policy = mixture``) or pass it to the constructor; see
         :meth:`set_behaviour_policy`.
         """
-        return self.__dict__.get("_behaviour_policy")
+        return get_unregistered(self, "_behaviour_policy")
 
     def set_behaviour_policy(self, module: TensorDictModuleBase | None) -> None:
         """Sets the behaviour policy the BC targets are sampled from.
@@ -142,7 +143,7 @@ class BehaviourCloningMixin(_LossBase):
                 f"{type(self).__name__}.behaviour_policy must be a TensorDict module (with in_keys) that writes "
                 f"'action' and 'action_log_prob', or None; got {type(module).__name__}."
             )
-        self.__dict__["_behaviour_policy"] = module
+        set_unregistered(self, "_behaviour_policy", module)
 
     def _bc_targets(self, states: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Actions ``[K, *batch, d]`` from the behaviour policy and their log-probs ``[K, *batch]``."""

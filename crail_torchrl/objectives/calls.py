@@ -21,6 +21,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from crail_torchrl.compat import ApplyHook, get_unregistered, pop_unregistered, set_unregistered
+
 __all__ = ["BoundNetworks", "MissingKeyError", "call", "call_ensemble", "check_loss_function", "distance", "read", "tanh_normal_rsample"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
@@ -29,7 +31,7 @@ LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
 if TYPE_CHECKING:  # what the mixin reads from the LossModule it is mixed into
     from torchrl.objectives import LossModule as _LossBase
 else:
-    _LossBase = object
+    _LossBase = ApplyHook  # an nn.Module at run time; mypy reads the LossModule it is mixed into
 
 
 class BoundNetworks(_LossBase):
@@ -49,15 +51,14 @@ class BoundNetworks(_LossBase):
 
     def bound(self, name: str) -> Any:
         """The network ``name``, holding exactly the tensors of ``<name>_params``."""
-        if not self.__dict__.get("_networks_bound", False):
+        if not get_unregistered(self, "_networks_bound", False):
             for network in self.online_networks:
                 getattr(self, network + "_params").to_module(getattr(self, network))
-            self.__dict__["_networks_bound"] = True
+            set_unregistered(self, "_networks_bound", True)
         return getattr(self, name)
 
-    def _apply(self, *args: Any, **kwargs: Any) -> Any:
-        self.__dict__.pop("_networks_bound", None)
-        return super()._apply(*args, **kwargs)
+    def _before_apply(self) -> None:  # .to / .cuda / .double replace the tensors: bind again at the next call
+        pop_unregistered(self, "_networks_bound")
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         state.pop("_networks_bound", None)

@@ -9,6 +9,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from crail_torchrl.compat import set_unregistered
+
 __all__ = ["LossStateValue", "shares_tensors"]
 
 
@@ -35,7 +37,7 @@ class LossStateValue(TensorDictModuleBase):
 
     def __init__(self, loss: Any, in_keys: Iterable[NestedKey], out_key: NestedKey = "state_value") -> None:
         super().__init__()
-        self.__dict__["loss"] = loss
+        set_unregistered(self, "loss", loss)
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
 
