@@ -4,7 +4,7 @@ Both sides: HalfCheetah-v5, (256, 256) networks, 10k uniform random frames
 (no updates before), then one update per frame in batches of 1,000 frames,
 and every 10k frames the mean return of ``--episodes`` deterministic
 episodes on the same evaluation env (``crail_torchrl.envs.make_env``, seed
-``seed + 1000``) through the same function (``recipes/train.py: evaluate``).
+``seed + 1000``) through the same function (``crail_torchrl.recipe.evaluation.evaluate``).
 
     python bench/sac_parity.py ours --seed 0                     # recipes/train.py, resumable
     python bench/sac_parity.py stock --seed 0 --rl-repo PATH     # torchrl's sota-implementations/sac
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import importlib.util
 import statistics
 import sys
 import time
@@ -36,13 +35,6 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "parity"
 TASK = "HalfCheetah-v5"
-
-
-def load_recipe():
-    spec = importlib.util.spec_from_file_location("crail_train", ROOT / "recipes" / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
-    return train
 
 
 def write(side: str, seed: int, rows: list[tuple[int, float]]) -> Path:
@@ -58,17 +50,19 @@ def write(side: str, seed: int, rows: list[tuple[int, float]]) -> Path:
 def run_ours(args) -> list[tuple[int, float]]:
     from hydra import compose, initialize_config_dir
 
-    train = load_recipe()
+    from crail_torchrl.recipe import CONFIG_DIR, run
+    from crail_torchrl.recipe.logs import eval_key, scalar_csv
+
     overrides = [
         "experiment=single", "experiment.module=sac2-nn256", f"seed={args.seed}", f"env.task={TASK}",
         f"collector.total_frames={args.frames}", "collector.frames_per_batch=1000", "collector.updates_per_frame=1",
         "collector.init_random_frames=10000", "eval.every_frames=10000", f"eval.episodes={args.episodes}",
         "checkpoint.every_frames=10000", f"run_dir={ROOT / 'runs' / 'parity' / f'ours_s{args.seed}'}", "logger.progress=false",
     ]
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=overrides)
-    train.run(cfg)
-    path = Path(cfg.run_dir) / "logs" / "scalars" / "eval" / "sac2_nn256" / "return.csv"
+    run(cfg)
+    path = scalar_csv(cfg.run_dir, eval_key("sac2_nn256"))
     rows = [line.split(",") for line in path.read_text().splitlines()]
     return [(int(float(s)), float(r)) for s, r in rows if int(float(s)) > 0 and int(float(s)) % 10000 == 0]
 
@@ -99,7 +93,7 @@ def run_stock(args) -> list[tuple[int, float]]:
                                              scratch_dir=None, device=torch.device("cpu"))
     optimizers = stock.make_sac_optimizer(cfg, loss_module)
 
-    train = load_recipe()
+    from crail_torchrl.recipe.evaluation import evaluate
     from crail_torchrl.envs import make_env
 
     eval_env = make_env(TASK, seed=args.seed + 1000, max_episode_steps=1000)
@@ -119,7 +113,7 @@ def run_stock(args) -> list[tuple[int, float]]:
                     opt.zero_grad(set_to_none=True)
                 target_net_updater.step()
         if frames % 10000 < cfg.collector.frames_per_batch:
-            ret = train.evaluate(model[0], eval_env, args.episodes, 1000, ExplorationType.DETERMINISTIC)
+            ret = evaluate(model[0], eval_env, args.episodes, 1000, ExplorationType.DETERMINISTIC)
             rows.append((frames, ret))
             print(f"stock s{args.seed} {frames} frames: {ret:.1f} ({frames / (time.perf_counter() - t0):.0f} fps)", flush=True)
     collector.shutdown()

@@ -5,7 +5,7 @@ Ray on the loopback address: Ray 2.61 replaces a loopback node address by the
 machine's own one, and its servers then listen on every interface, unless the
 process had ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` in its environment when it
 imported Ray. torchrl imports Ray when it is installed (its Ray replay buffer),
-so the variable must be set before torchrl is imported: ``recipes/train.py``
+so the variable must be set before torchrl is imported: ``crail_torchrl.recipe``
 sets it first thing unless it is set. :func:`keep_on_loopback` sets it (or
 says why it cannot) for the settings that start a new instance on a loopback
 address, and refuses it for a connection to a cluster, which a process with

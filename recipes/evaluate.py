@@ -20,43 +20,37 @@ from __future__ import annotations
 
 import argparse
 import csv
-import importlib.util
 from pathlib import Path
 
 from omegaconf import open_dict
 
 from crail_torchrl.learner.calibration import calibrate_values
+from crail_torchrl.recipe.evaluation import evaluate_all, final_weights
+from crail_torchrl.recipe.logs import MIXTURE, MIXTURE_STOCHASTIC
+from crail_torchrl.recipe.run_dir import load_run
 
-RECIPES = Path(__file__).resolve().parent
 CSV_COLUMNS = ["run", "label", "task_id", "seed", "frames", "episodes", "policy", "greedy", "stochastic", "weight",
                "offset", "calibration_episodes"]
 
 
-def _train():
-    spec = importlib.util.spec_from_file_location("crail_train_for_evaluate", RECIPES / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
-    return train
-
-
-def evaluate_run(train, run_dir: Path, episodes: int, recalibrate: int = 0) -> list[dict]:
+def evaluate_run(run_dir: Path, episodes: int, recalibrate: int = 0) -> list[dict]:
     """One row per policy (every module, then ``mixture``) of the run in ``run_dir``; with ``recalibrate``,
     the offsets b_i of Eq. 2 are measured again on that many episodes of each module first."""
-    run = train.load_run(run_dir)
+    run = load_run(run_dir)
     with open_dict(run.cfg):
         run.cfg.eval.episodes, run.cfg.eval.stochastic_modules = episodes, True
     if recalibrate:
         calibrate_values(run.crail, run.eval_env, recalibrate, run.cfg.eval.max_episode_steps, run.cfg.agent.gamma)
     offsets = run.crail.mixture.value_offsets_by_name()
-    returns, _ = train.evaluate_all(run.crail, run.eval_env, run.cfg)
-    weights = train.final_weights(run.crail, run.transitions)
+    returns, _ = evaluate_all(run.crail, run.eval_env, run.cfg)
+    weights = final_weights(run.crail, run.transitions)
     run.eval_env.close()
     common = {"run": str(run_dir), "label": run.cfg.experiment.name, "task_id": run.cfg.env.task,
               "seed": run.cfg.seed, "frames": run.frames, "episodes": episodes, "calibration_episodes": recalibrate}
     rows = [{**common, "policy": name, "greedy": returns[name], "stochastic": returns[f"{name}/stochastic"],
              "weight": weights.get(name, float("nan")), "offset": offsets[name]} for name in run.crail.modules]
-    rows.append({**common, "policy": "mixture", "greedy": returns["mixture"],
-                 "stochastic": returns["mixture_stochastic"], "weight": 1.0, "offset": float("nan")})
+    rows.append({**common, "policy": MIXTURE, "greedy": returns[MIXTURE],
+                 "stochastic": returns[MIXTURE_STOCHASTIC], "weight": 1.0, "offset": float("nan")})
     return rows
 
 
@@ -91,9 +85,9 @@ def main(argv=None) -> list[dict]:
     missing = [str(d) for d in args.run_dirs if not (d / "checkpoint").is_dir()]
     if missing:
         raise SystemExit(f"no checkpoint/ in {missing}: evaluate.py needs run folders that saved a checkpoint.")
-    train, rows = _train(), []
+    rows = []
     for run_dir in args.run_dirs:
-        run_rows = evaluate_run(train, run_dir, args.episodes, args.recalibrate)
+        run_rows = evaluate_run(run_dir, args.episodes, args.recalibrate)
         print_rows(run_rows)
         rows += run_rows
     if args.csv is not None:

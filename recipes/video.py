@@ -12,22 +12,12 @@ at each step, as ``eval.video=true`` draws them.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 from pathlib import Path
 
 from torchrl.envs.utils import ExplorationType
 
+from crail_torchrl.recipe.run_dir import load_run
 from crail_torchrl.record import MujocoRenderer, annotate_modules, record_episode, video_fps, write_video
-
-RECIPES = Path(__file__).resolve().parent
-
-
-def load_run(run_dir: Path):
-    """The run restored from its checkpoint, by recipes/train.py's ``load_run``."""
-    spec = importlib.util.spec_from_file_location("crail_train_for_video", RECIPES / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
-    return train.load_run(run_dir)
 
 
 def main(argv=None) -> Path:

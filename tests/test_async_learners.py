@@ -2,7 +2,6 @@
 processes that update every module, publish versions and record the version that acted, checkpoint and
 resume; the same on a local Ray instance (loopback only, no dashboard, no usage statistics); a time
 budget that survives resume; and the refusals of bad learner settings."""
-import importlib.util
 import ipaddress
 import os
 import re
@@ -21,10 +20,10 @@ from crail_torchrl.learner.async_learners import VERSION_KEY, AsyncLearners, Lea
 from crail_torchrl.learner.checkpoint import load_checkpoint_files
 from sockets import listening_addresses
 
+import crail_torchrl.recipe as recipe
+from crail_torchrl.recipe import loop
+
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("crail_train_async", ROOT / "recipes" / "train.py")
-train = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(train)
 
 MODULES = ["sac_rbf", "dpg_rbf", "reinforce_rbf"]
 TINY = [
@@ -115,16 +114,16 @@ class Interrupted(Exception):
 
 def test_async_recipe_on_processes_checkpoints_and_resumes(tmp_path, monkeypatch, capsys):
     run_dir = tmp_path / "run"
-    evaluate_all = train.evaluate_all
+    evaluate_all = recipe.evaluate_all
 
     def interrupted(crail, env, cfg, videos=None, step=0):  # the run dies after its checkpoint at frame 100
         if step >= 200:
             raise Interrupted
         return evaluate_all(crail, env, cfg, videos, step)
 
-    monkeypatch.setattr(train, "evaluate_all", interrupted)
+    monkeypatch.setattr(loop, "evaluate_all", interrupted)
     with pytest.raises(Interrupted):
-        train.run(config(run_dir, "collector.total_frames=300", *ASYNC))
+        recipe.run(config(run_dir, "collector.total_frames=300", *ASYNC))
     monkeypatch.undo()
     state, data = checkpoint(run_dir)
     assert state["counters"]["frames"] == 100
@@ -134,7 +133,7 @@ def test_async_recipe_on_processes_checkpoints_and_resumes(tmp_path, monkeypatch
     at_100 = torch.tensor([state["learner"]["modules"][n]["num_updates"] for n in MODULES])
 
     capsys.readouterr()
-    result = train.run(config(run_dir, "collector.total_frames=300", *ASYNC))  # the same command again
+    result = recipe.run(config(run_dir, "collector.total_frames=300", *ASYNC))  # the same command again
     assert capsys.readouterr().out.startswith(f"resuming {run_dir} from frame 100")
     assert result["frames"] == 300
     state, data = checkpoint(run_dir)
@@ -156,7 +155,7 @@ def test_async_recipe_on_a_local_ray_instance(tmp_path, monkeypatch):
     ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1", configure_logging=False)
     try:
         nodes = [n["NodeManagerAddress"] for n in ray.nodes()]
-        result = train.run(config(tmp_path, "collector.total_frames=140", *ASYNC, "learner.backend=ray"))
+        result = recipe.run(config(tmp_path, "collector.total_frames=140", *ASYNC, "learner.backend=ray"))
         listening = listening_addresses(os.getpid())  # this process and the Ray servers and workers it started
     finally:
         ray.shutdown()
@@ -169,16 +168,16 @@ def test_async_recipe_on_a_local_ray_instance(tmp_path, monkeypatch):
 
 def test_a_time_budget_stops_the_run_and_holds_on_resume(tmp_path, capsys):
     budget = ["collector.total_frames=100000", "eval.every_frames=100000", "checkpoint.every_frames=100000"]
-    result = train.run(config(tmp_path, *budget, "collector.max_seconds=0.1"))  # past it after a batch or two
+    result = recipe.run(config(tmp_path, *budget, "collector.max_seconds=0.1"))  # past it after a batch or two
     spent = checkpoint(tmp_path)[0]["counters"]["seconds"]
     assert spent >= 0.1 and result["frames"] < 100000
     assert steps(tmp_path, "train/seconds")[-1] == result["frames"]
     rows = {p: p.read_text() for p in (tmp_path / "logs" / "scalars").rglob("*.csv")}
-    again = train.run(config(tmp_path, *budget, "collector.max_seconds=0.1"))  # spent: nothing is trained or logged again
+    again = recipe.run(config(tmp_path, *budget, "collector.max_seconds=0.1"))  # spent: nothing is trained or logged again
     assert again["frames"] == result["frames"] and {p: p.read_text() for p in rows} == rows
     more = round(spent + 0.05, 3)
     capsys.readouterr()
-    longer = train.run(config(tmp_path, *budget, f"collector.max_seconds={more}"))  # a larger budget goes on
+    longer = recipe.run(config(tmp_path, *budget, f"collector.max_seconds={more}"))  # a larger budget goes on
     assert f"  resumed with collector.max_seconds: 0.1 -> {more}" in capsys.readouterr().out
     assert longer["frames"] > result["frames"] and checkpoint(tmp_path)[0]["counters"]["seconds"] >= more
 
@@ -196,12 +195,12 @@ def test_a_time_budget_stops_the_run_and_holds_on_resume(tmp_path, capsys):
 ])
 def test_bad_learner_settings_name_the_key_the_value_and_the_choices(tmp_path, override, message):
     with pytest.raises(ValueError, match=re.escape(message)):
-        train.preflight(config(tmp_path / "run", override))
+        recipe.preflight(config(tmp_path / "run", override))
     assert not (tmp_path / "run").exists()
 
 
 def test_the_synchronous_default_and_the_resumable_placement_keys(tmp_path):
     cfg = config(tmp_path)
     assert cfg.learner.mode == "sync" and cfg.collector.max_seconds is None
-    assert all(train.resumable(k) for k in ("learner.backend", "learner.groups", "learner.ray_init.address", "collector.max_seconds"))
-    assert not any(train.resumable(k) for k in ("learner.mode", "learner.sync_every"))
+    assert all(recipe.resumable(k) for k in ("learner.backend", "learner.groups", "learner.ray_init.address", "collector.max_seconds"))
+    assert not any(recipe.resumable(k) for k in ("learner.mode", "learner.sync_every"))

@@ -1,7 +1,8 @@
 """The docs run as written: every Python block of docs/*.md, every shell command of README.md and
 docs/*.md (recipe overrides composed and checked, script flags known to the script), every --help.
 (README.md's Python blocks: tests/test_readme.py.)"""
-import importlib.util
+import ast
+import importlib
 import json
 import re
 import shlex
@@ -13,6 +14,9 @@ from pathlib import Path
 import pytest
 from help_texts import SUBPARSERS
 from hydra import compose, initialize_config_dir
+
+import crail_torchrl.recipe as recipe
+from crail_torchrl.recipe.sweeps import without_hydra
 
 # under pytest-xdist (make test) this file's tests share one worker, which runs the scripts' --help once
 pytestmark = pytest.mark.xdist_group("docs")
@@ -43,14 +47,6 @@ def make_targets(page: Path) -> list[str]:
     return re.findall(r"^make (\w+)", "\n".join(re.findall(r"```bash\n(.*?)```", page.read_text(), re.S)), re.M)
 
 
-def _load_train():
-    spec = importlib.util.spec_from_file_location("crail_train_docs", ROOT / "recipes" / "train.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-train = _load_train()
 _help_texts: dict[str, dict] = {}
 
 
@@ -72,12 +68,26 @@ def script_help(*args: str) -> str:
     return text["out"]
 
 
+def imported_names(code: str) -> list[tuple[str, str]]:
+    """``(module, name)`` for every ``from crail_torchrl... import name`` of a block."""
+    return [(node.module, alias.name) for node in ast.walk(ast.parse(code))
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("crail_torchrl") for alias in node.names]
+
+
 @pytest.mark.parametrize("page", [p for p in DOCS if python_blocks(p)], ids=lambda p: p.name)
 def test_python_blocks_run(page, tmp_path, monkeypatch):
+    """Every block runs, in order, and uses the public API only: each name it imports from crail_torchrl is in
+    that module's ``__all__`` (where it has one), so the docs show what the package exports."""
     monkeypatch.chdir(tmp_path)  # whatever a block writes stays out of the repo
     namespace = {}
+    private = []
     for code in python_blocks(page):
         exec(compile(code, str(page), "exec"), namespace)
+        for module, name in imported_names(code):
+            public = getattr(importlib.import_module(module), "__all__", None)
+            if public is not None and name not in public:
+                private.append(f"{module}.{name}")
+    assert not private, f"{page.name} imports names that their modules do not export (__all__): {private}"
 
 
 ALL_COMMANDS = sorted({(page.name, c) for page in PAGES for c in shell_commands(page)})
@@ -99,7 +109,7 @@ def test_shell_commands_compose(page, command, tmp_path, monkeypatch):
             args = [a.split(",")[0] if "=" in a and "[" not in a else a for a in args if a != "-m"]
         with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
             cfg = compose("config", overrides=[*args, f"run_dir={tmp_path / 'run'}"], return_hydra_config=True)
-        train.preflight(train._without_hydra(cfg))
+        recipe.preflight(without_hydra(cfg))
         return
     help_args = (script,)
     text = script_help(script)

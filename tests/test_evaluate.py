@@ -1,23 +1,21 @@
 """recipes/evaluate.py and eval.stochastic_modules: every policy of a trained run, greedy and stochastic."""
 import csv
-import importlib.util
 import math
 
 import pytest
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from test_recipes import RECIPES, config, scalar_rows, train  # the recipe and its tiny budgets
+from scripts import recipe_script
+from test_recipes import config, recipe, scalar_rows  # the recipe and its tiny budgets
 
-spec = importlib.util.spec_from_file_location("crail_evaluate", RECIPES / "evaluate.py")
-evaluate = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(evaluate)
+evaluate = recipe_script("evaluate")
 
 CPG = ["reinforce_base", "reinforce_wide", "reinforce_deep", "cpg"]  # the cpg experiment's modules
 
 
 def test_the_recipe_logs_every_module_stochastic_beside_greedy(tmp_path):
-    result = train.run(config(tmp_path, "experiment=cpg", "eval.stochastic_modules=true"))
+    result = recipe.run(config(tmp_path, "experiment=cpg", "eval.stochastic_modules=true"))
     assert set(result["eval"]) == {*CPG, *(f"{n}/stochastic" for n in CPG), "mixture", "mixture_stochastic"}
     for name in CPG:
         assert [s for s, _ in scalar_rows(tmp_path, f"eval/{name}/return")] == [20, 40]
@@ -28,14 +26,14 @@ def test_the_recipe_logs_every_module_stochastic_beside_greedy(tmp_path):
 
 def test_evaluate_restores_the_run_and_scores_every_policy_both_ways(tmp_path):
     run_dir = tmp_path / "run"
-    train.run(config(run_dir, "experiment=cpg"))
+    recipe.run(config(run_dir, "experiment=cpg"))
     rows = evaluate.main([str(run_dir), "--episodes", "2", "--csv", str(tmp_path / "eval.csv")])
     assert [r["policy"] for r in rows] == [*CPG, "mixture"]
     assert all(r["frames"] == 40 and r["episodes"] == 2 and r["seed"] == 0 for r in rows)
     assert sum(r["weight"] for r in rows[:-1]) == pytest.approx(1.0, abs=1e-5)
     # the first policy evaluated, by hand: the restored module acting greedily on a new copy of the run's
     # evaluation env, two episodes of at most eval.max_episode_steps = 10 steps, rewards summed and averaged
-    run = train.load_run(run_dir)
+    run = recipe.load_run(run_dir)
     actor, returns = run.crail.modules[CPG[0]].actor, []
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for _ in range(2):
@@ -60,7 +58,7 @@ def test_evaluate_recalibrates_the_offsets_on_new_episodes(tmp_path):
     # DPG x RBF alone: its calibration episode is its greedy policy, so a by-hand rollout repeats it
     run_dir = tmp_path / "run"
     with pytest.warns(UserWarning, match="at least one stochastic module"):
-        train.run(config(run_dir, "experiment=single", "experiment.module=dpg-rbf", "agent.gamma=0.5"))
+        recipe.run(config(run_dir, "experiment=single", "experiment.module=dpg-rbf", "agent.gamma=0.5"))
     with pytest.warns(UserWarning, match="at least one stochastic module"):
         kept = evaluate.main([str(run_dir), "--episodes", "1"])
     assert kept[0]["offset"] == 0.0 and kept[0]["calibration_episodes"] == 0  # trained without calibration
@@ -70,7 +68,7 @@ def test_evaluate_recalibrates_the_offsets_on_new_episodes(tmp_path):
     # by hand: b = mean over t of V(x_t) - G_t, G_t = sum_k 0.5^k r_{t+k}, over the 10 - 7 + 1 = 4 steps
     # whose return-to-go the 10-step episode holds (0.5^7 <= 0.01)
     with pytest.warns(UserWarning, match="at least one stochastic module"):
-        run = train.load_run(run_dir)
+        run = recipe.load_run(run_dir)
     actor = run.crail.modules["dpg_rbf"].actor
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         episode = run.eval_env.rollout(10, actor, break_when_any_done=True)
@@ -92,4 +90,4 @@ def test_evaluate_refuses_folders_without_a_checkpoint_and_bad_episode_counts(tm
     bad.mkdir()
     (bad / "config.yaml").write_text("experiment:\n  name: nope\n")
     with pytest.raises(ValueError, match=r"experiment 'nope' is none of recipes/config/experiment/ \(\['clis', "):
-        train.load_run(bad)
+        recipe.load_run(bad)

@@ -1,6 +1,5 @@
 """Several envs per collector (``collector.num_envs``): the mixture's state stays per env."""
 import functools
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -15,11 +14,10 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from crail_torchrl.learner import CRAIL, EpisodeWindowSampler, make_replay_buffers, sample_sequences
 from crail_torchrl.modules import halfcheetah_cpg
+import crail_torchrl.recipe as recipe
+from crail_torchrl.learner.checkpoint import checkpoint_info
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-spec = importlib.util.spec_from_file_location("crail_train_parallel", RECIPES / "train.py")
-train = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(train)
 
 
 def _primed(seed, steps, primer):
@@ -67,10 +65,10 @@ def config(run_dir, *overrides):
 def test_the_recipe_collects_from_two_envs_into_one_buffer(tmp_path):
     cfg = config(tmp_path, "experiment=single", "experiment.module=sac-nn", "collector.num_envs=2",
                  "collector.parallel=false")
-    result = train.run(cfg)
+    result = recipe.run(cfg)
     assert result["frames"] == 40
-    assert train.checkpoint_info(tmp_path / "checkpoint")["stored"] == 40  # both envs' frames in the one buffer
-    env, *_ = train.build(cfg)
+    assert checkpoint_info(tmp_path / "checkpoint")["stored"] == 40  # both envs' frames in the one buffer
+    env, *_ = recipe.build(cfg)
     assert env.batch_size == torch.Size([2])
 
 
@@ -87,7 +85,7 @@ def test_the_recipe_collects_from_two_envs_into_one_buffer(tmp_path):
 ])
 def test_bad_parallel_collection_settings_are_named(tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
-        train.preflight(config(tmp_path, *overrides))
+        recipe.preflight(config(tmp_path, *overrides))
 
 
 def _interleaved(num_envs, steps_per_env, batches, episode=1000):
@@ -149,10 +147,10 @@ def test_whole_batches_are_needed_with_several_envs():
 def test_reinforce_and_the_cpg_train_on_sequences_from_two_envs(tmp_path):
     cfg = config(tmp_path, "experiment=cpg", "collector.num_envs=2", "collector.parallel=false", "agent.seq_len=8",
                  "agent.num_sequences=2", "collector.updates_per_frame=0.2", "eval.episodes=0")
-    result = train.run(cfg)
+    result = recipe.run(cfg)
     assert result["frames"] == 40
-    env, _, crail, transitions, sequences = train.build(cfg)
-    train.load_checkpoint(tmp_path, crail, transitions)
+    env, _, crail, transitions, sequences = recipe.build(cfg)
+    recipe.load_checkpoint(tmp_path, crail, transitions)
     assert all(m.num_updates > 0 for m in crail.modules.values()), {n: m.num_updates for n, m in crail.modules.items()}
     batch = sample_sequences(sequences).reshape(2, 8)
     steps, done = batch["step_count"].squeeze(-1), batch["next", "done"].squeeze(-1)
@@ -164,10 +162,10 @@ def test_reinforce_and_the_cpg_train_on_sequences_from_two_envs(tmp_path):
 def test_two_collector_workers_feed_the_one_buffer_and_act_with_the_latest_parameters(tmp_path):
     cfg = config(tmp_path, "experiment=cpg", "collector.workers=2", "agent.seq_len=8", "agent.num_sequences=2",
                  "collector.updates_per_frame=0.2", "eval.episodes=0")
-    result = train.run(cfg)
+    result = recipe.run(cfg)
     assert result["frames"] == 40
-    env, _, crail, transitions, sequences = train.build(cfg)
-    train.load_checkpoint(tmp_path, crail, transitions)
+    env, _, crail, transitions, sequences = recipe.build(cfg)
+    recipe.load_checkpoint(tmp_path, crail, transitions)
     assert len(transitions) == 40 and all(m.num_updates > 0 for m in crail.modules.values())
     data = transitions.storage[:40]
     assert data["collector", "traj_ids"].reshape(2, 2, 10)[:, 0].unique().numel() >= 2  # each worker its own trajectories
@@ -177,8 +175,8 @@ def test_two_collector_workers_feed_the_one_buffer_and_act_with_the_latest_param
         end = int(done[k].float().argmax()) + 1 if done[k].any() else 8
         assert (steps[k, :end].diff() == 1).all(), steps[k]
     # the workers act with the parameters the main process holds after update_policy_weights_()
-    collector = train.make_collector(cfg, env, crail.acting_policy(), 40,
-                                     train.env_makers(cfg, 2, 8, crail.mixture.make_tensordict_primer()))
+    collector = recipe.make_collector(cfg, env, crail.acting_policy(), 40,
+                                     recipe.env_makers(cfg, 2, 8, crail.mixture.make_tensordict_primer()))
     try:
         with torch.no_grad():  # V_cpg far above every other value: Eq. 2 puts all the weight on the CPG
             for name, p in crail.modules["cpg"].loss.named_parameters():

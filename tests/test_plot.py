@@ -1,7 +1,6 @@
 """recipes/plot.py on fake run folders laid out as recipes/train.py writes them."""
 import csv
 import doctest
-import importlib.util
 import json
 from pathlib import Path
 
@@ -18,10 +17,9 @@ TASK = "HalfCheetah-v5"
 
 @pytest.fixture(scope="module")
 def plot():
-    spec = importlib.util.spec_from_file_location("crail_plot_under_test", PLOT_PY)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    from crail_torchrl.recipe import plots
+
+    return plots
 
 
 def write_csv(path: Path, rows, tail: str = "") -> None:

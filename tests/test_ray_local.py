@@ -20,10 +20,10 @@ pytestmark = pytest.mark.xdist_group("ray")
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "recipes" / "config"
 LOAD_TRAIN = f"""
-import importlib.util, json, os, sys
-spec = importlib.util.spec_from_file_location("crail_train_ray", {str(ROOT / "recipes" / "train.py")!r})
-train = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(train)
+import json, os, sys
+import crail_torchrl.recipe as recipe
+from crail_torchrl.ray_local import init_ray
+from crail_torchrl.recipe.sweeps import keep_sweep_on_loopback
 from hydra import compose, initialize_config_dir
 def config(*overrides):
     with initialize_config_dir(config_dir={str(CONFIG)!r}, version_base="1.3"):
@@ -48,9 +48,9 @@ def test_the_recipes_local_ray_instance_listens_on_loopback_only():
 from omegaconf import OmegaConf
 from sockets import listening_addresses
 cfg = config("learner.mode=async", "learner.backend=ray", "learner.ray_init.num_cpus=1")
-train.validate(cfg)
+recipe.validate(cfg)
 init = OmegaConf.to_container(cfg.learner.ray_init)
-train.init_ray(init)
+init_ray(init)
 import ray
 nodes = [n["NodeManagerAddress"] for n in ray.nodes()]
 listening = sorted(listening_addresses(os.getpid()))  # this process and the Ray servers and workers it started
@@ -68,7 +68,7 @@ out = {"env": os.environ.get("%s")}
 for name, overrides in (("local", ["hydra/launcher=ray_local"]),
                         ("cluster", ["hydra/launcher=ray", "hydra.launcher.ray.init.address=auto"])):
     try:
-        train.keep_sweep_on_loopback(config(*overrides))
+        keep_sweep_on_loopback(config(*overrides))
         out[name] = "ok"
     except (ValueError, RuntimeError) as err:
         out[name] = str(err)
@@ -118,16 +118,13 @@ def test_a_setting_that_would_leave_the_loopback_is_refused_with_the_way_out(mon
 
 
 def test_a_run_that_would_join_a_cluster_from_the_loopback_is_refused_by_its_key(monkeypatch):
-    import importlib.util
-
     from hydra import compose, initialize_config_dir
 
-    spec = importlib.util.spec_from_file_location("crail_train_ray_check", ROOT / "recipes" / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
+    import crail_torchrl.recipe as recipe
+
     monkeypatch.setenv(LOOPBACK_ENV, "0")
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
         cfg = compose("config", overrides=["learner.mode=async", "learner.backend=ray", "learner.ray_init.address=auto",
                                            "learner.ray_init._node_ip_address=null"])
     with pytest.raises(ValueError, match=f"learner.ray_init: address='auto' joins a Ray cluster, but {LOOPBACK_ENV}=0"):
-        train.validate(cfg)
+        recipe.validate(cfg)

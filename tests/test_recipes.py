@@ -1,5 +1,4 @@
 """The recipe end to end, with tiny budgets, on both backends."""
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -8,10 +7,11 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+import crail_torchrl.recipe as recipe
+from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy
+from crail_torchrl.recipe import loop
+
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-spec = importlib.util.spec_from_file_location("crail_train", RECIPES / "train.py")
-train = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(train)
 
 TINY = [
     "collector.total_frames=40",
@@ -50,9 +50,9 @@ def test_every_configuration_runs_end_to_end(tmp_path, experiment, backend):
     cfg = config(tmp_path, f"experiment={experiment}", f"env.backend={backend}", *extra)
     if experiment == "single":  # DPG alone: no stochastic module to explore
         with pytest.warns(UserWarning, match="at least one stochastic module"):
-            result = train.run(cfg)
+            result = recipe.run(cfg)
     else:
-        result = train.run(cfg)
+        result = recipe.run(cfg)
     meta = json.loads((tmp_path / "run.json").read_text())
     assert meta["backend"] == backend and meta["experiment"] == cfg.experiment.name
     assert result["frames"] == 40
@@ -77,10 +77,10 @@ def test_every_configuration_runs_end_to_end(tmp_path, experiment, backend):
 
 def test_value_calibration_compares_each_module_value_with_its_own_return(tmp_path):
     cfg = config(tmp_path, "experiment=crail")
-    _, eval_env, crail, _, _ = train.build(cfg)
+    _, eval_env, crail, _, _ = recipe.build(cfg)
     names = list(crail.modules)
-    rollouts = {name: train.eval_rollouts(m.actor, eval_env, 2, 7) for name, m in crail.modules.items()}
-    out = train.value_calibration(crail, rollouts, 0.9)
+    rollouts = {name: recipe.eval_rollouts(m.actor, eval_env, 2, 7) for name, m in crail.modules.items()}
+    out = recipe.value_calibration(crail, rollouts, 0.9)
     assert list(out) == names
     for name in names:
         net = crail.modules[name].value_network
@@ -100,19 +100,35 @@ def test_every_family_runs(tmp_path, backend):
         for experiment in ["crail", "cpg"]:
             run_dir = tmp_path / f"{task}_{experiment}"
             overrides = [f"env.task={task}", f"env.backend={backend}", f"experiment={experiment}", "collector.total_frames=20"]
-            result = train.run(config(run_dir, *overrides))
+            result = recipe.run(config(run_dir, *overrides))
             assert result["frames"] == 20
             assert json.loads((run_dir / "run.json").read_text())["task"] == task
 
 
 def test_tensorboard_logger(tmp_path):
-    train.run(config(tmp_path, "experiment=single", "experiment.module=sac-rbf", "logger.backend=tensorboard"))
-    assert list((tmp_path / "logs").rglob("events.out.tfevents*"))
+    """The TensorBoard events hold every scalar of the CSV copy, at the same steps, with the same values."""
+    from tensorboard.backend.event_processing.event_accumulator import SCALARS, EventAccumulator
+
+    recipe.run(config(tmp_path, "experiment=single", "experiment.module=sac-rbf", "logger.backend=tensorboard"))
+    events = list((tmp_path / "logs").rglob("events.out.tfevents*"))
+    assert len(events) == 1
+    board = EventAccumulator(str(events[0]), size_guidance={SCALARS: 0})  # 0: every event, none sampled away
+    board.Reload()
+    scalars = tmp_path / "logs" / "scalars"
+    csv_tags = {str(p.relative_to(scalars).with_suffix("")) for p in scalars.rglob("*.csv")}
+    assert set(board.Tags()["scalars"]) == csv_tags
+    assert {"eval/sac_rbf/return", "eval/mixture/return", "weights/sac_rbf", "loss/sac_rbf/loss_actor"} <= csv_tags
+    for tag in csv_tags:
+        logged = [(e.step, e.value) for e in board.Scalars(tag)]
+        rows = scalar_rows(tmp_path, tag)
+        assert [s for s, _ in logged] == [int(s) for s, _ in rows], tag
+        # TensorBoard keeps float32
+        assert [v for _, v in logged] == pytest.approx([v for _, v in rows], rel=1e-6, abs=1e-6), tag
 
 
 def test_resume_after_interruption_continues_where_it_stopped(tmp_path, monkeypatch):
     cfg = config(tmp_path, "experiment=crail", "collector.total_frames=60", "checkpoint.every_frames=40")
-    real = train.evaluate_all
+    real = recipe.evaluate_all
     calls = []
 
     def interrupted(*args, **kwargs):  # the third evaluation (frame 60) is interrupted
@@ -121,15 +137,15 @@ def test_resume_after_interruption_continues_where_it_stopped(tmp_path, monkeypa
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(train, "evaluate_all", interrupted)
+    monkeypatch.setattr(loop, "evaluate_all", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        train.run(cfg)
+        recipe.run(cfg)
     # the checkpoint was taken at frame 40; frame 60 was logged before the interruption
     state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
     assert state["counters"]["frames"] == 40
     assert [s for s, _ in scalar_rows(tmp_path, "weights/sac_nn")] == [20, 40, 60]
-    monkeypatch.setattr(train, "evaluate_all", real)
-    result = train.run(cfg)  # the same command resumes
+    monkeypatch.setattr(loop, "evaluate_all", real)
+    result = recipe.run(cfg)  # the same command resumes
     assert result["frames"] == 60
     # every frame is logged once, in order: the resumed run did not restart at 0
     assert [s for s, _ in scalar_rows(tmp_path, "weights/sac_nn")] == [20, 40, 60]
@@ -141,17 +157,17 @@ def test_resume_after_interruption_continues_where_it_stopped(tmp_path, monkeypa
 
 def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_path):
     cfg = config(tmp_path, "experiment=single", "experiment.module=sac-rbf", "collector.total_frames=60")
-    train.run(config(tmp_path, "experiment=single", "experiment.module=sac-rbf", "collector.total_frames=20"))
+    recipe.run(config(tmp_path, "experiment=single", "experiment.module=sac-rbf", "collector.total_frames=20"))
     state = tmp_path / "checkpoint" / "state.pt"
     state.write_bytes(b"not a checkpoint")
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     with pytest.raises(RuntimeError, match=r"cannot resume from .*checkpoint/state.pt: it holds 16 bytes, \d+ were "
                        r"written: truncated or overwritten. Nothing was changed or deleted"):
-        train.run(cfg)
+        recipe.run(cfg)
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
     assert state.read_bytes() == b"not a checkpoint"
     with pytest.raises(ValueError, match="holds a run made with other hyperparameters"):
-        train.run(config(tmp_path, "experiment=crail"))
+        recipe.run(config(tmp_path, "experiment=crail"))
 
 
 @pytest.mark.parametrize(
@@ -182,7 +198,7 @@ def test_corrupt_or_mismatched_checkpoint_is_a_clear_error_and_keeps_files(tmp_p
 def test_bad_overrides_fail_at_start_up(tmp_path, override, message):
     run_dir = tmp_path / "run"
     with pytest.raises(ValueError, match=message):
-        train.run(config(run_dir, "experiment=single", override))
+        recipe.run(config(run_dir, "experiment=single", override))
     assert not run_dir.exists()
 
 
@@ -193,7 +209,7 @@ def test_calibrated_mixing_values_end_to_end(tmp_path, experiment):
     modules = ["experiment.modules=[sac-rbf,dpg-nn]"] if experiment == "crail" else []
     cfg = config(tmp_path, f"experiment={experiment}", *modules, "agent.calibrate.every_frames=20", "agent.gamma=0.5",
                  "collector.total_frames=100")
-    result = train.run(cfg)
+    result = recipe.run(cfg)
     names = json.loads((tmp_path / "run.json").read_text())["modules"]
     # the calibration's episodes are frames: each calibration runs every module for one 10-step episode
     spent = scalar_rows(tmp_path, "train/calibration_frames")
@@ -209,13 +225,13 @@ def test_calibrated_mixing_values_end_to_end(tmp_path, experiment):
         assert {v for _, v in scalar_rows(tmp_path, f"calibration/{name}/steps")} == {4.0}  # 10 - 7 + 1
         assert {v for _, v in scalar_rows(tmp_path, f"calibration/{name}/env_steps")} == {10.0}
         last[name] = rows[-1][1]
-    _, _, crail, transitions, _ = train.build(cfg)
-    train.load_checkpoint(tmp_path, crail, transitions)
+    _, _, crail, transitions, _ = recipe.build(cfg)
+    recipe.load_checkpoint(tmp_path, crail, transitions)
     # the buffer holds what the collector collected; calibration steps only count
     assert len(transitions) + spent[-1][1] == result["frames"]
     assert crail.mixture.value_offsets.tolist() == pytest.approx([last[n] for n in names], rel=1e-6)
     with pytest.raises(ValueError, match="agent.calibrate.every_frames > 0 needs learner.mode=sync"):
-        train.run(config(tmp_path / "async", "experiment=crail", "agent.calibrate.every_frames=20", "agent.gamma=0.5",
+        recipe.run(config(tmp_path / "async", "experiment=crail", "agent.calibrate.every_frames=20", "agent.gamma=0.5",
                          "learner.mode=async"))
 
 
@@ -224,7 +240,7 @@ def test_warns_when_sequence_modules_never_train(tmp_path, capsys):
     cfg = config(tmp_path / "run", "experiment=crail", "experiment.modules=[sac-rbf,reinforce-rbf]", "agent.seq_len=100",
                  "agent.sequence_sampler=slice")
     with pytest.warns(UserWarning, match=r"\['reinforce_rbf'\] were never updated.*agent.seq_len=100"):
-        train.run(cfg)
+        recipe.run(cfg)
     table = capsys.readouterr().out
     assert "updates" in table
     rows = {line.split()[0]: line.split() for line in table.splitlines() if line.startswith(("sac_rbf", "reinforce_rbf"))}
@@ -232,7 +248,7 @@ def test_warns_when_sequence_modules_never_train(tmp_path, capsys):
     # the window sampler: episodes shorter than T count, and REINFORCE trains from the first T steps
     cfg = config(tmp_path / "run2", "experiment=crail", "experiment.modules=[sac-rbf,reinforce-rbf]", "agent.seq_len=100",
                  "agent.sequence_sampler=window", "collector.total_frames=160", "collector.frames_per_batch=40")
-    train.run(cfg)
+    recipe.run(cfg)
     rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines() if line.startswith("reinforce_rbf")}
     assert int(rows["reinforce_rbf"][-1]) > 0
 
@@ -243,9 +259,9 @@ def test_random_warm_up_frames_store_their_true_density(tmp_path):
     import math
 
     cfg = config(tmp_path, "experiment=crail", "collector.init_random_frames=20", "experiment.modules=[sac-rbf,dpg-rbf]")
-    train.run(cfg)
-    env, _, crail, transitions, _ = train.build(cfg)
-    train.load_checkpoint(tmp_path, crail, transitions)
+    recipe.run(cfg)
+    env, _, crail, transitions, _ = recipe.build(cfg)
+    recipe.load_checkpoint(tmp_path, crail, transitions)
     data = transitions.storage[: len(transitions)]
     assert len(data) == 40
     warm, rest = data[:20], data[20:]
@@ -258,11 +274,11 @@ def test_rbf_inputs_are_fitted_once_and_restored_on_resume(tmp_path):
     from crail_torchrl.networks import NormalizedRBF
 
     cfg = config(tmp_path, "experiment=crail", "experiment.modules=[sac-rbf,dpg-nn]", "agent.rbf_fit_frames=20")
-    train.run(cfg)
-    _, _, fresh, transitions, _ = train.build(cfg)
+    recipe.run(cfg)
+    _, _, fresh, transitions, _ = recipe.build(cfg)
     rbfs = [m for m in fresh.modules["sac_rbf"].actor.modules() if isinstance(m, NormalizedRBF)]
     assert rbfs and all(torch.equal(m.input_scale, torch.ones_like(m.input_scale)) for m in rbfs)  # not fitted yet
-    counters = train.load_checkpoint(tmp_path, fresh, transitions)
+    counters = recipe.load_checkpoint(tmp_path, fresh, transitions)
     assert counters["rbf_fitted"]
     # the checkpoint restores the statistics fitted on the first 20 frames, not unit scales
     assert all(not torch.equal(m.input_scale, torch.ones_like(m.input_scale)) for m in rbfs)
@@ -277,23 +293,23 @@ def test_recipe_step_sizes_are_the_library_defaults(tmp_path):
 
 def test_a_rerun_of_a_finished_run_keeps_its_baselines(tmp_path):
     # the rerun's evaluation env has seen other episodes than the first end's: it would score other baselines
-    train.run(config(tmp_path, "experiment=cpg"))
+    recipe.run(config(tmp_path, "experiment=cpg"))
     first = (tmp_path / "baselines.json").read_text()
-    result = train.run(config(tmp_path, "experiment=cpg"))
+    result = recipe.run(config(tmp_path, "experiment=cpg"))
     assert (tmp_path / "baselines.json").read_text() == first
     saved = json.loads(first)
     assert saved.pop("episodes") == 3  # TINY's eval.episodes is below the minimum of 3
     assert result["baselines"] == saved
     (tmp_path / "baselines.json").write_text("{not json")  # a damaged file is evaluated and written again
-    again = train.run(config(tmp_path, "experiment=cpg"))["baselines"]
+    again = recipe.run(config(tmp_path, "experiment=cpg"))["baselines"]
     assert set(again) == {"zero action", "uniform random"}
     assert json.loads((tmp_path / "baselines.json").read_text()) == {**again, "episodes": 3}
 
 
 def test_a_rerun_with_more_evaluation_episodes_scores_its_baselines_again(tmp_path, capsys):
-    train.run(config(tmp_path, "experiment=cpg"))
+    recipe.run(config(tmp_path, "experiment=cpg"))
     before = json.loads((tmp_path / "baselines.json").read_text())
-    after = train.run(config(tmp_path, "experiment=cpg", "eval.episodes=4"))["baselines"]
+    after = recipe.run(config(tmp_path, "experiment=cpg", "eval.episodes=4"))["baselines"]
     assert "scored 3 episodes and eval.episodes asks 4" in capsys.readouterr().out
     assert json.loads((tmp_path / "baselines.json").read_text()) == {**after, "episodes": 4}
     assert after["uniform random"] != before["uniform random"]  # four other random episodes
@@ -307,7 +323,7 @@ def test_baselines_zero_action_by_hand():
     from crail_torchrl.envs import make_env
 
     cfg = OmegaConf.create({"eval": {"episodes": 3, "max_episode_steps": 40}})
-    got = train.evaluate_baselines(make_env("halfcheetah", seed=7, max_episode_steps=40), cfg)
+    got = recipe.evaluate_baselines(make_env("halfcheetah", seed=7, max_episode_steps=40), cfg)
     env = make_env("halfcheetah", seed=7, max_episode_steps=40)
     zero = torch.zeros(env.full_action_spec["action"].shape)
     by_hand = []
@@ -328,7 +344,7 @@ def test_window_sampler_warning_names_the_missing_steps(tmp_path):
     cfg = config(tmp_path / "run", "experiment=crail", "experiment.modules=[sac-rbf,reinforce-rbf]", "agent.seq_len=100",
                  "agent.sequence_sampler=window")
     with pytest.warns(UserWarning, match=r"never updated: the window sampler needs agent.seq_len=100 stored steps and the run stored 40"):
-        train.run(cfg)
+        recipe.run(cfg)
 
 
 def test_arbiter_end_to_end_trains_logs_checkpoints_and_resumes(tmp_path):
@@ -337,15 +353,15 @@ def test_arbiter_end_to_end_trains_logs_checkpoints_and_resumes(tmp_path):
     the async learner are refused before anything is written."""
     common = ["experiment=crail", "experiment.modules=[sac-rbf,dpg-nn]", "agent.mixing_source=arbiter",
               "agent.arbiter.preset=BASE", "eval.same_initial_states=true"]
-    train.run(config(tmp_path, *common))
+    recipe.run(config(tmp_path, *common))
     losses = scalar_rows(tmp_path, "loss/arbiter/loss_arbiter")
     assert losses and all(math.isfinite(v) for _, v in losses)
     names = json.loads((tmp_path / "run.json").read_text())["modules"]
     for name in names:
         assert [s for s, _ in scalar_rows(tmp_path, f"eval/{name}/arbiter_value")] == [20, 40]
     cfg = config(tmp_path, *common, "collector.total_frames=60")
-    _, _, crail, transitions, _ = train.build(cfg)
-    train.load_checkpoint(tmp_path, crail, transitions)
+    _, _, crail, transitions, _ = recipe.build(cfg)
+    recipe.load_checkpoint(tmp_path, crail, transitions)
     saved = {k: v.clone() for k, v in crail.arbiter.loss.state_dict().items()}
     updates = crail.arbiter.num_updates
     assert updates > 0
@@ -353,9 +369,9 @@ def test_arbiter_end_to_end_trains_logs_checkpoints_and_resumes(tmp_path):
     states = transitions.sample(8)
     torch.testing.assert_close(crail.mixture.log_weights(states).exp(),
                                torch.softmax(crail.mixture.beta * crail.arbiter.loss.module_values(states), -1))
-    train.run(cfg)  # resumed: 40 more frames
-    _, _, resumed, transitions, _ = train.build(cfg)
-    train.load_checkpoint(tmp_path, resumed, transitions)
+    recipe.run(cfg)  # resumed: 40 more frames
+    _, _, resumed, transitions, _ = recipe.build(cfg)
+    recipe.load_checkpoint(tmp_path, resumed, transitions)
     assert resumed.arbiter.num_updates > updates
     assert any(not torch.equal(saved[k], v) for k, v in resumed.arbiter.loss.state_dict().items() if k in saved)
     for override, message in (("agent.calibrate.every_frames=20", "agent.calibrate.every_frames > 0 corrects each "
@@ -363,21 +379,21 @@ def test_arbiter_end_to_end_trains_logs_checkpoints_and_resumes(tmp_path):
                               ("learner.mode=async", "agent.mixing_source=arbiter needs learner.mode=sync")):
         run_dir = tmp_path / override.split("=")[0]
         with pytest.raises(ValueError, match=message):
-            train.run(config(run_dir, *common, override, "eval.max_episode_steps=500"))
+            recipe.run(config(run_dir, *common, override, "eval.max_episode_steps=500"))
         assert not run_dir.exists()
 
 
 def test_same_initial_states_start_every_policy_of_an_evaluation_alike(tmp_path):
     cfg = config(tmp_path, "experiment=crail", "eval.same_initial_states=true", "eval.episodes=3")
-    _, env, _, _, _ = train.build(cfg)  # the evaluation env
-    seeds = train.eval_seeds(cfg, 3)
+    _, env, _, _, _ = recipe.build(cfg)  # the evaluation env
+    seeds = recipe.eval_seeds(cfg, 3)
     assert seeds is not None and len(set(seeds)) == 3
     spec = env.full_action_spec["action"]
-    zero = train.FixedPolicy(lambda obs: torch.zeros(*obs.shape[:-1], spec.shape[-1]), spec)
-    first = [td["observation"][0] for td in train.eval_rollouts(zero, env, 3, 5, seeds=seeds)]
-    again = [td["observation"][0] for td in train.eval_rollouts(train.UniformRandomPolicy(spec), env, 3, 5, seeds=seeds)]
+    zero = FixedPolicy(lambda obs: torch.zeros(*obs.shape[:-1], spec.shape[-1]), spec)
+    first = [td["observation"][0] for td in recipe.eval_rollouts(zero, env, 3, 5, seeds=seeds)]
+    again = [td["observation"][0] for td in recipe.eval_rollouts(UniformRandomPolicy(spec), env, 3, 5, seeds=seeds)]
     assert all(torch.equal(a, b) for a, b in zip(first, again))  # the same three initial states, in order
     assert not torch.equal(first[0], first[1])
-    unseeded = [td["observation"][0] for td in train.eval_rollouts(zero, env, 3, 5)]
+    unseeded = [td["observation"][0] for td in recipe.eval_rollouts(zero, env, 3, 5)]
     assert not all(torch.equal(a, b) for a, b in zip(first, unseeded))
-    assert train.eval_seeds(config(tmp_path, "experiment=crail"), 3) is None
+    assert recipe.eval_seeds(config(tmp_path, "experiment=crail"), 3) is None

@@ -1,6 +1,5 @@
 """Checkpoints and resume: atomic folders, sizes that follow the stored frames, named corruption,
 refused hyperparameter changes, and exactly-once logs after a SIGKILL at fixed points."""
-import importlib.util
 import json
 import subprocess
 import sys
@@ -22,15 +21,9 @@ pytestmark = pytest.mark.xdist_group("resume")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load(name, path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-train = _load("crail_train_resume", ROOT / "recipes" / "train.py")
-faults = _load("crail_fault_injection", ROOT / "bench" / "fault_injection.py")
+import crail_torchrl.recipe as recipe  # noqa: E402
+from scripts import load_script  # noqa: E402
+faults = load_script("bench/fault_injection.py", "crail_fault_injection")
 
 
 def frames(n, obs_dim=17, act_dim=6):
@@ -129,15 +122,15 @@ def config(run_dir, *overrides):
 
 
 def test_resuming_with_other_hyperparameters_is_refused_with_the_diff(tmp_path, capsys):
-    train.run(config(tmp_path, "collector.total_frames=20"))
+    recipe.run(config(tmp_path, "collector.total_frames=20"))
     saved = (tmp_path / "config.yaml").read_text()
     with pytest.raises(ValueError, match=r"(?s)other hyperparameters.*agent.beta: 0.05 -> 0.3\n  buffer.batch_size: 16 -> 8"):
-        train.run(config(tmp_path, "collector.total_frames=20", "agent.beta=0.3", "buffer.batch_size=8"))
+        recipe.run(config(tmp_path, "collector.total_frames=20", "agent.beta=0.3", "buffer.batch_size=8"))
     with pytest.raises(ValueError, match="agent.weighting: 'per_decision_self_normalized' -> 'multiple'"):
-        train.run(config(tmp_path, "collector.total_frames=20", "agent.weighting=multiple"))
+        recipe.run(config(tmp_path, "collector.total_frames=20", "agent.weighting=multiple"))
     capsys.readouterr()
     # the documented keys may change: a longer run, other evaluations, another logger setting, threads
-    result = train.run(config(tmp_path, "collector.total_frames=40", "eval.episodes=2", "threads=1", "checkpoint.every_frames=20"))
+    result = recipe.run(config(tmp_path, "collector.total_frames=40", "eval.episodes=2", "threads=1", "checkpoint.every_frames=20"))
     assert result["frames"] == 40
     out = capsys.readouterr().out.splitlines()
     assert out[0] == f"resuming {tmp_path} from frame 20: checkpoint {tmp_path / 'checkpoint'} (the latest checkpoint)"
@@ -152,9 +145,9 @@ def test_resuming_with_other_hyperparameters_is_refused_with_the_diff(tmp_path, 
 def test_an_override_the_experiment_ignores_is_an_error(tmp_path, experiment, override):
     key = override.split("=")[0].split(".")[1]
     with pytest.raises(ValueError, match=rf"experiment=\S+ fixes experiment.{key}=.*so {override.split('=')[0]}=.*would be ignored"):
-        train.preflight(config(tmp_path / "run", f"experiment={experiment}", override))
-    train.preflight(config(tmp_path / "run", f"experiment={experiment}", f"experiment.{override.split('.', 1)[1]}"))
-    train.preflight(config(tmp_path / "run", "experiment=crail", override))  # crail follows agent.*
+        recipe.preflight(config(tmp_path / "run", f"experiment={experiment}", override))
+    recipe.preflight(config(tmp_path / "run", f"experiment={experiment}", f"experiment.{override.split('.', 1)[1]}"))
+    recipe.preflight(config(tmp_path / "run", "experiment=crail", override))  # crail follows agent.*
     assert not (tmp_path / "run").exists()
 
 
@@ -171,12 +164,12 @@ def test_a_second_process_in_a_run_folder_is_refused_and_a_killed_holder_frees_i
     from crail_torchrl.learner.run_lock import RunFolderInUse, check_run_folder_free, hold_run_folder
 
     run_dir = tmp_path / "run"
-    frames = train.run(config(run_dir))["frames"]  # a finished run: its folder is free again once run() returns
+    frames = recipe.run(config(run_dir))["frames"]  # a finished run: its folder is free again once run() returns
     files = lambda: {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file() and p.name != ".lock"}  # noqa: E731
     before = files()
     holder = hold_elsewhere(run_dir)
     with pytest.raises(RunFolderInUse, match=f"is in use by another process \\(pid {holder.pid}\\)"):
-        train.run(config(run_dir))
+        recipe.run(config(run_dir))
     with pytest.raises(RunFolderInUse, match=str(run_dir)):
         with hold_run_folder(run_dir):
             pass
@@ -186,7 +179,7 @@ def test_a_second_process_in_a_run_folder_is_refused_and_a_killed_holder_frees_i
     check_run_folder_free(run_dir)
     with hold_run_folder(run_dir), hold_run_folder(run_dir):  # one process may hold its folder twice
         check_run_folder_free(run_dir)
-    assert train.run(config(run_dir))["frames"] == frames  # the finished run, rerun
+    assert recipe.run(config(run_dir))["frames"] == frames  # the finished run, rerun
 
 
 def test_csv_truncation_drops_later_and_cut_rows(tmp_path):
@@ -194,13 +187,13 @@ def test_csv_truncation_drops_later_and_cut_rows(tmp_path):
     log.parent.mkdir(parents=True)
     log.write_text("20,1.0\n40,2.0\n60,3.0\n8")  # "8": the start of "80,..." that a kill cut
     (tmp_path / "scalars" / "y.csv").write_text("60,1.0\n")
-    assert train.truncate_csv_logs(tmp_path / "scalars", 40) == 3
+    assert recipe.truncate_csv_logs(tmp_path / "scalars", 40) == 3
     assert log.read_text() == "20,1.0\n40,2.0\n"
     assert not (tmp_path / "scalars" / "y.csv").exists()
 
 
 def _reference(tmp_path):
-    train.run(config(tmp_path / "reference"))
+    recipe.run(config(tmp_path / "reference"))
     return faults.snapshot(tmp_path / "reference")
 
 
@@ -220,7 +213,7 @@ def test_sigkill_then_rerun_logs_every_step_once(tmp_path, reference, kill_at, c
     assert code == -9, text
     found = find_checkpoint(run_dir / "checkpoint")[0]
     capsys.readouterr()
-    train.run(config(run_dir))  # the same command again
+    recipe.run(config(run_dir))  # the same command again
     first = capsys.readouterr().out.splitlines()[0]
     got = faults.snapshot(run_dir)
     assert faults.compare(reference, got) == []
@@ -232,21 +225,21 @@ def test_sigkill_then_rerun_logs_every_step_once(tmp_path, reference, kill_at, c
 
 def test_rerunning_a_finished_run_logs_nothing_twice(tmp_path, reference):
     run_dir = tmp_path / "run"
-    train.run(config(run_dir))
+    recipe.run(config(run_dir))
     assert faults.compare(reference, faults.snapshot(run_dir)) == []
-    train.run(config(run_dir))
+    recipe.run(config(run_dir))
     assert faults.compare(reference, faults.snapshot(run_dir)) == []
     assert json.loads((run_dir / "checkpoint" / "manifest.json").read_text())["info"] == {"frames": 60, "stored": 60}
 
 
 def test_keys_another_config_version_added_or_removed_are_allowed_and_printed(tmp_path, capsys):
-    train.run(config(tmp_path, "collector.total_frames=20"))
+    recipe.run(config(tmp_path, "collector.total_frames=20"))
     saved = tmp_path / "config.yaml"
     text = saved.read_text()
     assert "  mixing_value: soft\n" in text
     saved.write_text(text.replace("  mixing_value: soft\n", "  retired_key: 1\n"))  # an older recipe's config
     capsys.readouterr()
-    train.run(config(tmp_path, "collector.total_frames=20"))
+    recipe.run(config(tmp_path, "collector.total_frames=20"))
     out = capsys.readouterr().out
     assert "  resumed with agent.mixing_value: '<absent>' -> 'soft'" in out
     assert "  resumed with agent.retired_key: 1 -> '<absent>'" in out

@@ -1,7 +1,6 @@
 """Sweeps of recipes/train.py through hydra's launchers: two tiny runs each, locally (joblib), on a local
 Ray instance (loopback only, no dashboard, no usage statistics) and with submitit's local launcher.
 Each launcher starts in a subprocess of its own, as from the command line; the Ray one starts one instance."""
-import importlib.util
 import os
 import shutil
 import subprocess
@@ -51,13 +50,12 @@ def single_run(tmp_path_factory):
     """Seed 0 run alone (no sweep): a sweep's run with the same overrides logs the same returns."""
     from hydra import compose, initialize_config_dir
 
-    spec = importlib.util.spec_from_file_location("crail_train_sweeps", TRAIN)
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
+    import crail_torchrl.recipe as recipe
+
     run_dir = tmp_path_factory.mktemp("single") / "run"
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         cfg = compose("config", overrides=[f"run_dir={run_dir}", "seed=0", *TINY])
-    train.run(cfg)
+    recipe.run(cfg)
     return mixture_returns(run_dir)
 
 

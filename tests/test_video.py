@@ -1,5 +1,4 @@
 """Evaluation videos: real headless MuJoCo rendering on both backends, a few frames each."""
-import importlib.util
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -13,7 +12,8 @@ from crail_torchrl.record import (
     MODULE_COLORS, MujocoRenderer, NoGLBackendError, annotate_modules, record_episode, video_fps, write_video,
 )
 
-from test_recipes import config, train  # the recipe and its tiny budgets
+from scripts import recipe_script
+from test_recipes import config, recipe  # the recipe and its tiny budgets
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
@@ -100,7 +100,7 @@ def test_write_video_formats_and_a_1000_step_episode_stays_small(tmp_path):
 def test_train_records_the_mixture_and_every_module(tmp_path, backend):
     cfg = config(tmp_path, "experiment=cpg", f"env.backend={backend}", "eval.video=true", "eval.video_modules=true",
                  "eval.video_width=64", "eval.video_height=48")
-    result = train.run(cfg)
+    result = recipe.run(cfg)
     names = ["reinforce_base", "reinforce_wide", "reinforce_deep", "cpg", "mixture"]
     expected = {str(tmp_path / "videos" / f"{n}_{s}.mp4") for n in names for s in (20, 40)}
     assert set(result["videos"]) == expected
@@ -113,7 +113,7 @@ def test_train_records_the_mixture_and_every_module(tmp_path, backend):
 
 def test_train_without_gl_goes_on_without_videos(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MUJOCO_GL", "disable")
-    result = train.run(config(tmp_path, "experiment=single", "experiment.module=sac-nn", "eval.video=true"))
+    result = recipe.run(config(tmp_path, "experiment=single", "experiment.module=sac-nn", "eval.video=true"))
     assert result["frames"] == 40 and result["videos"] == [] and result["figures"]
     assert "eval.video=true, but no video can be rendered here" in capsys.readouterr().out
     assert not (tmp_path / "videos").exists()
@@ -128,15 +128,13 @@ def test_train_without_gl_goes_on_without_videos(tmp_path, monkeypatch, capsys):
 ])
 def test_bad_video_settings_are_named(tmp_path, override, message):
     with pytest.raises(ValueError, match=message):
-        train.validate(config(tmp_path, override))
+        recipe.validate(config(tmp_path, override))
 
 
 def test_video_of_a_trained_run(tmp_path):
-    spec = importlib.util.spec_from_file_location("crail_video", RECIPES / "video.py")
-    video = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(video)
+    video = recipe_script("video")
     run_dir = tmp_path / "run"
-    train.run(config(run_dir, "experiment=cpg"))
+    recipe.run(config(run_dir, "experiment=cpg"))
     out = video.main([str(run_dir), "--out", str(tmp_path / "v.gif"), "--steps", "6", "--width", "64", "--height", "48"])
     assert iio.imread(out).shape == (4, 48, 64, 3)  # steps 0, 2, 4, 6
     with pytest.raises(SystemExit, match=r"Unknown policy 'sac'; valid policies: \['mixture', 'mixture_stochastic', "

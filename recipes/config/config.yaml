@@ -151,4 +151,4 @@ hydra:
     chdir: false
   callbacks:
     preflight:               # checks the overrides and the resume before hydra writes run_dir/hydra and train.log
-      _target_: __main__.Preflight   # (a multirun: the shared overrides before the sweep starts, each run's at its start)
+      _target_: crail_torchrl.recipe.sweeps.Preflight   # (a multirun: the shared overrides before the sweep starts, each run's at its start)

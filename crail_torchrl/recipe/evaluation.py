@@ -1,0 +1,215 @@
+"""Evaluations: every module alone and the mixture, greedy and stochastic; the baselines; the videos.
+
+:func:`evaluate_all` is what a run logs every ``eval.every_frames`` frames (``eval/<policy>/return``,
+:func:`log_evaluation`), :func:`run_baselines` what it writes once at its end (``baselines.json``), and
+:class:`EvalVideos` the videos of ``eval.video=true``.
+"""
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from crail_torchrl.learner import CRAIL, returns_to_go
+from crail_torchrl.modules import FixedPolicy, UniformRandomPolicy
+from crail_torchrl.record import MujocoRenderer, NoGLBackendError, annotate_modules, record_episode, video_fps, write_video
+from crail_torchrl.recipe.logs import (
+    BASELINE_EPISODES, BASELINES, BASELINES_JSON, MIXTURE, MIXTURE_STOCHASTIC, VIDEOS, RunLogger, eval_key,
+)
+
+__all__ = [
+    "EvalVideos", "eval_rollouts", "eval_seeds", "evaluate", "evaluate_all", "evaluate_baselines", "final_weights",
+    "log_evaluation", "make_eval_videos", "mean_return", "run_baselines", "value_calibration",
+]
+
+
+# ----------------------------------------------------------------------------- episodes
+@torch.no_grad()
+def eval_rollouts(policy: Any, env: Any, episodes: int, max_steps: int,
+                  exploration: ExplorationType = ExplorationType.DETERMINISTIC, record: Any = None,
+                  seeds: list[int] | None = None) -> list[TensorDictBase]:
+    """``episodes`` episodes of ``policy``, greedy by default. ``record(policy, exploration)``, if given,
+    runs the first episode instead (rendering it) and returns its rollout. ``seeds``: episode i starts
+    after ``env.set_seed(seeds[i])``, so that every policy given the same seeds starts from the same states."""
+    out = []
+    with set_exploration_type(exploration):
+        for i in range(episodes):
+            if seeds is not None:
+                env.set_seed(seeds[i])
+            if i == 0 and record is not None:
+                out.append(record(policy, exploration))
+            else:
+                out.append(env.rollout(max_steps, policy, break_when_any_done=True, auto_cast_to_device=True))
+    return out
+
+
+def mean_return(rollouts: list[TensorDictBase]) -> float:
+    return sum(td["next", "reward"].sum().item() for td in rollouts) / max(len(rollouts), 1)
+
+
+def evaluate(policy: Any, env: Any, episodes: int, max_steps: int,
+             exploration: ExplorationType = ExplorationType.DETERMINISTIC, record: Any = None,
+             seeds: list[int] | None = None) -> float:
+    """Mean return of ``policy`` over ``episodes`` episodes (paper: 10 per module), greedy by default."""
+    return mean_return(eval_rollouts(policy, env, episodes, max_steps, exploration, record, seeds))
+
+
+def eval_seeds(cfg: DictConfig, episodes: int) -> list[int] | None:
+    """The evaluation env's seed for each episode with ``eval.same_initial_states`` (every policy of every
+    evaluation then starts its episode i from the same state), else ``None`` (the env's own sequence)."""
+    if not cfg.eval.get("same_initial_states", False):
+        return None
+    return [10_000 * (cfg.seed + 1) + 7 * k for k in range(episodes)]
+
+
+# ----------------------------------------------------------------------------- the run's evaluation
+def value_calibration(crail: CRAIL, rollouts: dict[str, list[TensorDictBase]], gamma: float) -> dict[str, dict]:
+    """For every module: the mean over its evaluation episodes of its own mixing value V_i(x_0) at the first
+    state (what Eq. 2 compares) and of the discounted return G_0 it then collected. A V_i far above G_0 is
+    an optimistic value, which draws the mixing weight onto module i."""
+    out = {}
+    for i, (name, episodes) in enumerate(rollouts.items()):
+        if not episodes:
+            continue
+        first = torch.stack([td[0] for td in episodes])
+        values = crail.mixture.state_values(first)[..., i]
+        g0 = [returns_to_go(td["next", "reward"], gamma)[0].item() for td in episodes]
+        out[name] = {"value": values.mean().item(), "discounted_return": sum(g0) / len(g0)}
+        if crail.mixture.scorer is not None:  # the arbiter's score of the module's action at x_0, against the same G_0
+            out[name]["arbiter_value"] = crail.mixture.scorer.module_values(first)[..., i].mean().item()
+    return out
+
+
+def evaluate_all(crail: CRAIL, env: Any, cfg: DictConfig, videos: EvalVideos | None = None,
+                 step: int = 0) -> tuple[dict[str, float], dict[str, dict]]:
+    """The mean returns of every module alone (greedy), the mixture greedy (``mixture``: the top-weighted
+    module's mean action) and the mixture stochastic (``mixture_stochastic``: pi_bar itself), and every
+    module's ``value_calibration``. With ``eval.stochastic_modules``, also every module alone acting with
+    its stochastic policy (``<module>/stochastic``), the policy that pi_bar samples. With ``videos``, the
+    first episode of the mixture (and of every module, ``eval.video_modules``) is recorded."""
+    n, steps = cfg.eval.episodes, cfg.eval.max_episode_steps
+    single = len(crail.modules) == 1  # one module: the greedy mixture is that module, evaluated here
+
+    def record(name: str) -> Any:
+        if videos is None or not videos.wants(name, single):
+            return None
+        return functools.partial(videos.record, name, step, MIXTURE if single else name)
+    seeds = eval_seeds(cfg, n)  # eval.same_initial_states: every policy below starts from the same states
+    episodes = {name: eval_rollouts(m.actor, env, n, steps, record=record(name), seeds=seeds)
+                for name, m in crail.modules.items()}
+    out = {name: mean_return(eps) for name, eps in episodes.items()}
+    out[MIXTURE] = (next(iter(out.values())) if single
+                    else evaluate(crail.mixture, env, n, steps, record=record(MIXTURE), seeds=seeds))
+    out[MIXTURE_STOCHASTIC] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM, seeds=seeds)
+    if cfg.eval.stochastic_modules:
+        for name, m in crail.modules.items():
+            out[f"{name}/stochastic"] = evaluate(m.actor, env, n, steps, ExplorationType.RANDOM, seeds=seeds)
+    return out, value_calibration(crail, episodes, cfg.agent.gamma)
+
+
+def log_evaluation(logger: RunLogger, returns: dict[str, float], calibration: dict[str, dict], step: int) -> None:
+    """``eval/<policy>/return`` for every policy (``eval/<module>/return_stochastic`` for a module's
+    stochastic policy), ``eval/<module>/value`` and ``eval/<module>/discounted_return``."""
+    for name, ret in returns.items():
+        policy, _, kind = name.partition("/")
+        logger.log_scalar(eval_key(policy, f"return_{kind}") if kind else eval_key(name), ret, step=step)
+    for name, terms in calibration.items():
+        for k, v in terms.items():
+            logger.log_scalar(eval_key(name, k), v, step=step)
+
+
+@torch.no_grad()
+def final_weights(crail: CRAIL, transitions: Any) -> dict[str, float]:
+    """The mean mixing weight of every module over one batch of replay states (nothing for an empty buffer)."""
+    if len(transitions) == 0:
+        return {}
+    sample = transitions.sample()
+    weights = crail.mixture.log_weights(sample).exp().mean(0)
+    return dict(zip(crail.modules, weights.tolist()))
+
+
+# ----------------------------------------------------------------------------- baselines
+def evaluate_baselines(env: Any, cfg: DictConfig) -> dict[str, float]:
+    """What doing nothing and acting at random score on the evaluation env: the zero action
+    (greedy), and uniform random actions, over ``eval.episodes`` episodes (at least 3)."""
+    spec = env.full_action_spec["action"]
+    zero = FixedPolicy(lambda obs: torch.zeros(*obs.shape[:-1], spec.shape[-1], dtype=obs.dtype), spec)
+    n, steps = max(cfg.eval.episodes, 3), cfg.eval.max_episode_steps
+    seeds = eval_seeds(cfg, n)
+    return {BASELINES[0]: evaluate(zero, env, n, steps, seeds=seeds),
+            BASELINES[1]: evaluate(UniformRandomPolicy(spec), env, n, steps, ExplorationType.RANDOM, seeds=seeds)}
+
+
+def run_baselines(run_dir: Path, env: Any, cfg: DictConfig) -> dict[str, float]:
+    """The run's ``baselines.json``: read if an earlier end of the same run wrote it over as many episodes
+    (a rerun of a finished run, whose evaluation env has seen other episodes, would score other ones), else
+    evaluated and written with the number of episodes it scored."""
+    path = run_dir / BASELINES_JSON
+    episodes = max(cfg.eval.episodes, 3)
+    if path.is_file():
+        try:
+            saved = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            saved = None
+        if isinstance(saved, dict) and set(saved) - {BASELINE_EPISODES} == set(BASELINES):
+            scored = saved.get(BASELINE_EPISODES, episodes)  # files written before the count was kept
+            if scored == episodes:
+                return {name: saved[name] for name in BASELINES}
+            print(f"{path} scored {scored} episodes and eval.episodes asks {episodes}: evaluating the baselines again")
+    baselines = evaluate_baselines(env, cfg)
+    path.write_text(json.dumps({**baselines, BASELINE_EPISODES: episodes}, indent=1))
+    return baselines
+
+
+# ----------------------------------------------------------------------------- videos
+class EvalVideos:
+    """Videos of evaluation episodes (``eval.video``): the greedy mixture's first episode, and with
+    ``eval.video_modules`` every module's, rendered at a fixed size every ``eval.video_frame_skip`` steps,
+    annotated with the module acting at each step, written to ``run_dir/videos/<policy>_<frame>.mp4``
+    and sent to the logger (``eval/<policy>/video``)."""
+
+    def __init__(self, cfg: DictConfig, env: Any, run_dir: Path, logger: RunLogger, modules: list[str]) -> None:
+        self.cfg, self.env, self.logger, self.modules = cfg.eval, env, logger, modules
+        self.folder = run_dir / VIDEOS
+        self.renderer = MujocoRenderer(env, cfg.eval.video_width, cfg.eval.video_height)  # NoGLBackendError
+        self.fps = video_fps(env, cfg.eval.video_frame_skip, cfg.eval.video_fps)
+        self.written: list[Path] = []
+
+    def wants(self, name: str, single: bool) -> bool:
+        return self.cfg.video_modules or name == MIXTURE or single
+
+    def record(self, name: str, step: int, label: str, policy: Any, exploration: ExplorationType) -> TensorDictBase:
+        """One evaluation episode of ``policy``, rendered; returns its rollout."""
+        episode = record_episode(self.env, policy, self.cfg.max_episode_steps, self.renderer,
+                                 self.cfg.video_frame_skip, exploration)
+        td = episode.rollout
+        if label == MIXTURE and "mixture_component" in td.keys():
+            acting, title = td["mixture_component"], "mixture (greedy)"
+        else:  # a module alone: its own colour
+            acting, title = [self.modules.index(name)] * td.shape[0], name
+        frames = annotate_modules(episode.frames, episode.steps, self.modules, acting,
+                                  title=f"{title}, frame {step}: return {episode.episode_return:.0f}")
+        path = write_video(self.folder / f"{label}_{step}.mp4", frames, self.fps)
+        self.written.append(path)
+        self.logger.log_video(eval_key(label, "video"), path, step, frames, self.fps)
+        return td
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def make_eval_videos(cfg: DictConfig, env: Any, run_dir: Path, logger: RunLogger, modules: list[str]) -> EvalVideos | None:
+    """``EvalVideos`` when ``eval.video`` is on and rendering works here; otherwise ``None``, saying why."""
+    if not cfg.eval.video or cfg.eval.episodes == 0:
+        return None
+    try:
+        return EvalVideos(cfg, env, run_dir, logger, modules)
+    except NoGLBackendError as err:
+        print(f"eval.video=true, but no video can be rendered here: {err} The run goes on without videos.", flush=True)
+        return None
