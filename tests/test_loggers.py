@@ -4,7 +4,7 @@ import io
 import imageio.v3 as iio
 import pytest
 
-from test_recipes import config, scalar_rows, train  # the recipe and its tiny budgets
+from test_recipes import config, recipe, scalar_rows  # the recipe and its tiny budgets
 
 # under pytest-xdist (make test) this file's tests share one worker, which builds the module's fixture once
 pytestmark = pytest.mark.xdist_group("loggers")
@@ -23,7 +23,7 @@ def runs(tmp_path_factory):
     try:
         for backend in LOGGERS:
             run_dir = tmp_path_factory.mktemp(backend)
-            out[backend] = run_dir, train.run(config(run_dir, "experiment=cpg", f"logger.backend={backend}", *VIDEO))
+            out[backend] = run_dir, recipe.run(config(run_dir, "experiment=cpg", f"logger.backend={backend}", *VIDEO))
     finally:
         mp.undo()
     return out
