@@ -31,7 +31,7 @@ from torchrl.objectives import DDPGLoss, SACLoss
 
 from crail_torchrl.modules import make_actor, make_critic
 from crail_torchrl.learner.module import compile_per_instance
-from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
+from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss, add_bc_targets
 
 warnings.filterwarnings("ignore")
 
@@ -83,6 +83,11 @@ class Update:
 
 
 make_update = Update
+
+
+def with_bc_targets(update, policy):
+    """``update`` on the batch with BC targets drawn from ``policy`` first, as the learner draws them."""
+    return lambda data: update(add_bc_targets(data, policy))
 
 
 def synchronize(device: torch.device | str | None) -> None:
@@ -189,7 +194,7 @@ def main():
                 fns = {
                     "torchrl": make_update(SACLoss(*nets(), num_qvalue_nets=nq)),
                     "ours_bc0": make_update(SACBCLoss(*nets(), num_qvalue_nets=nq, bc_coef=0.0)),
-                    "ours_bc1": make_update(SACBCLoss(*nets(), num_qvalue_nets=nq, bc_coef=1.0, behaviour_policy=behaviour)),
+                    "ours_bc1": with_bc_targets(make_update(SACBCLoss(*nets(), num_qvalue_nets=nq, bc_coef=1.0)), behaviour),
                 }
                 if args.compile and preset == "NN":  # the whole loss under torch.compile, each side
                     fns["torchrl_c"] = make_update(SACLoss(*nets(), num_qvalue_nets=nq), compile=True)
@@ -207,7 +212,7 @@ def main():
         fns = {
             "torchrl": make_update(DDPGLoss(*nets())),
             "ours_bc0": make_update(DDPGBCLoss(*nets(), bc_coef=0.0)),
-            "ours_bc1": make_update(DDPGBCLoss(*nets(), bc_coef=1.0, behaviour_policy=behaviour)),
+            "ours_bc1": with_bc_targets(make_update(DDPGBCLoss(*nets(), bc_coef=1.0)), behaviour),
         }
         t = time_pair(fns, data, args.reps)
         rows.append((f"DDPG {preset}", t["torchrl"], t["ours_bc0"], t["ours_bc1"]))
@@ -215,7 +220,8 @@ def main():
         seq = batch(args.batch).reshape(8, -1)
         fns = {
             "ours_bc0": make_update(ISReinforceLoss(copy.deepcopy(actor), copy.deepcopy(v))),
-            "ours_bc1": make_update(ISReinforceLoss(copy.deepcopy(actor), copy.deepcopy(v), bc_coef=1.0, behaviour_policy=behaviour)),
+            "ours_bc1": with_bc_targets(make_update(ISReinforceLoss(copy.deepcopy(actor), copy.deepcopy(v), bc_coef=1.0)),
+                                        behaviour),
         }
         t = time_pair(fns, seq, args.reps)
         rows.append((f"ISReinforce {preset}", float("nan"), t["ours_bc0"], t["ours_bc1"]))

@@ -5,13 +5,13 @@ installed torch and torchrl, so a release that changes one of them fails there f
 - :func:`set_unregistered` / :func:`get_unregistered` / :func:`pop_unregistered`: an attribute that
   ``nn.Module.__setattr__`` must not register. Assigning an ``nn.Module`` to a module's attribute makes
   it a child: its parameters join ``parameters()`` (so an optimiser over them trains them) and
-  ``state_dict()``. A loss's behaviour policy (the mixture, which holds every module's actor), the
-  mixture's components (owned by their losses) and a wrapper's loss belong elsewhere and must be
-  references only. A flag read on the hot path (``bc_active``) lives there too: a plain Python bool,
+  ``state_dict()``. The mixture's components (owned by their losses) and a wrapper's loss belong
+  elsewhere and must be references only. A flag read on the hot path (``bc_active``) lives there too: a plain Python bool,
   read without a device sync.
-- :class:`AssignmentHook`: ``loss.behaviour_policy = mixture`` must go through a setter, but
-  ``nn.Module.__setattr__`` registers a module value before a class property's setter is ever
-  called; a ``__setattr__`` override is the one way in.
+- :class:`AssignmentHook`: ``loss.bc_coef = 0.05`` must keep the hot-path flag ``bc_active`` (a
+  Python bool) in step with the registered buffer, and check the value; ``nn.Module.__setattr__``
+  handles buffers and modules before a class property's setter is ever called, so a
+  ``__setattr__`` override is the one way in.
 - :class:`ApplyHook`: a loss that binds its online networks to its parameter tensors must rebind after
   ``.to`` / ``.cuda`` / ``.double``, which all go through ``nn.Module._apply`` and replace the tensors.
 - :func:`functional_networks`: torchrl's ``LossModule.convert_to_functional`` keeps the network a

@@ -8,7 +8,7 @@ from torchrl.objectives import ValueEstimators
 
 from crail_torchrl.learner import CRAIL, make_mixture
 from crail_torchrl.modules import MixtureActor, make_actor, make_critic
-from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
+from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss, add_bc_targets
 
 OBS, ACT = 5, 3
 SPEC = Bounded(-1.0, 1.0, (ACT,))
@@ -39,21 +39,30 @@ def transitions(n=16):
     }, [n])
 
 
-def test_behaviour_policy_is_an_assignable_property_and_never_a_submodule():
+def test_a_loss_reads_its_bc_targets_and_add_bc_targets_draws_them():
     ls = losses()
     sac, other = ls["sac"], ls["reinforce"]
     mixture = MixtureActor([other.actor_network], [other.state_value_network()])
-    n_params = len(list(sac.parameters()))
-    with pytest.raises(KeyError, match=r"SACBCLoss: bc_coef=0.1.* > 0 needs BC targets: set loss.behaviour_policy"):
+    with pytest.raises(KeyError, match=r"SACBCLoss: bc_coef=0.1.* > 0 needs BC targets under 'bc_action'.*add_bc_targets"):
         sac(transitions())
-    sac.behaviour_policy = mixture
-    assert sac.behaviour_policy is mixture
-    assert len(list(sac.parameters())) == n_params and "behaviour_policy" not in dict(sac.named_children())
-    assert torch.isfinite(sac(transitions())["loss_bc"])
-    sac.behaviour_policy = None
-    assert sac.behaviour_policy is None
-    with pytest.raises(TypeError, match="behaviour_policy must be a TensorDict module"):
-        sac.behaviour_policy = "mixture"
+    batch = transitions()
+    torch.manual_seed(3)
+    with_targets = add_bc_targets(batch, mixture, keys=sac.tensor_keys)
+    assert "bc_action" not in batch.keys()  # the input batch is not written to
+    # the targets are the mixture's own draws: the same seed, the same actions and densities
+    torch.manual_seed(3)
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    with set_exploration_type(ExplorationType.RANDOM):
+        direct = mixture(batch.select("observation").clone())
+    torch.testing.assert_close(with_targets["bc_action"], direct["action"])
+    torch.testing.assert_close(with_targets["bc_action_log_prob"], direct["action_log_prob"])
+    out = sac(with_targets)
+    torch.testing.assert_close(out["bc_kl"], (direct["action_log_prob"] - sac.actor_network.log_density(
+        batch, direct["action"])).mean(), rtol=1e-5, atol=1e-5)
+    picked = add_bc_targets(batch, mixture, max_states=5)
+    assert picked["bc_mask"].sum() == 5 and (picked["bc_action"][~picked["bc_mask"]] == 0).all()
+    with pytest.raises(TypeError, match="BC targets come from a TensorDict policy"):
+        add_bc_targets(batch, "mixture")
 
 
 @pytest.mark.parametrize("order", ["losses_first", "loss_after_the_mixture"])
@@ -62,11 +71,10 @@ def test_make_mixture_wires_both_ways_in_either_order(order):
     late = ls.pop("reinforce") if order == "loss_after_the_mixture" else None
     mixture = make_mixture(ls, beta=0.05)
     assert mixture.names == list(ls) and mixture.beta == 0.05
-    assert all(loss.behaviour_policy is mixture for loss in ls.values())
-    if late is not None:  # a loss built after the mixture takes it as its behaviour policy
-        late = ISReinforceLoss(make_actor("RBF", "stochastic", OBS, SPEC), make_critic("RBF", "V", OBS), bc_coef=0.1,
-                               behaviour_policy=mixture.as_stepwise())
-        assert late.behaviour_policy is mixture
+    if late is not None:  # a loss built after the mixture reads the same targets
+        late = ISReinforceLoss(make_actor("RBF", "stochastic", OBS, SPEC), make_critic("RBF", "V", OBS), bc_coef=0.1)
+        seq = add_bc_targets(batch_for("reinforce"), mixture.as_stepwise(), keys=late.tensor_keys)
+        assert torch.isfinite(late(seq)["loss_bc"])
     # V_i come from the losses' own (trained) parameters: a change of the loss shows in the weights
     td = TensorDict({"observation": torch.randn(4, OBS)}, [4])
     before = mixture.state_values(td)
@@ -75,11 +83,10 @@ def test_make_mixture_wires_both_ways_in_either_order(order):
             p.add_(1.0)
     assert not torch.allclose(before[..., 0], mixture.state_values(td)[..., 0])
     for name, loss in ls.items():
-        assert torch.isfinite(loss(batch_for(name))["loss_bc"])
+        assert torch.isfinite(loss(add_bc_targets(batch_for(name), mixture.as_stepwise(), keys=loss.tensor_keys))["loss_bc"])
     others = losses()
     episodic = make_mixture(others, mode="episodic")  # the BC target is pi_bar at each state: its stepwise view
-    assert episodic.mode == "episodic"
-    assert all(loss.behaviour_policy.mode == "stepwise" and loss.behaviour_policy is not episodic for loss in others.values())
+    assert episodic.mode == "episodic" and episodic.as_stepwise().mode == "stepwise"
     with pytest.raises(TypeError, match="loss 'x' .* has no actor_network"):
         make_mixture({"x": torch.nn.Linear(2, 2)})
 

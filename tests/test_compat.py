@@ -96,14 +96,13 @@ def test_own_code_gives_each_instance_a_code_object_of_its_own():
     assert fa(5) == 10 and fb(5) == 15
 
 
-def test_the_bc_loss_keeps_its_behaviour_policy_out_of_its_parameters_and_pickles():
+def test_the_bc_coefficient_assignment_goes_through_the_hook_and_pickles():
     spec = Bounded(-1.0, 1.0, (2,))
     loss = DDPGBCLoss(make_actor("NN", "deterministic", 3, spec), make_critic("NN", "Q", 3, 2), bc_coef=0.5)
-    n = len(list(loss.parameters()))
-    policy = make_actor("NN", "stochastic", 3, spec)
-    loss.behaviour_policy = policy
-    assert loss.behaviour_policy is policy and len(list(loss.parameters())) == n
-    loss.bc_coef = 0.0
-    assert loss.bc_active is False and loss.bc_coef.item() == 0.0
+    buffer = loss.bc_coef
+    loss.bc_coef = 0.0  # written into the registered buffer, and the hot-path flag follows
+    assert loss.bc_active is False and loss.bc_coef.item() == 0.0 and loss.bc_coef is buffer
     copy = pickle.loads(pickle.dumps(loss))
-    assert copy.bc_active is False and copy.behaviour_policy is not None
+    assert copy.bc_active is False
+    copy.bc_coef = 0.25
+    assert copy.bc_active is True

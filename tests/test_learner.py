@@ -73,9 +73,8 @@ def test_modules_update_independently():
 
 def test_bc_target_is_the_current_mixture():
     crail, transitions, _ = _setup(["sac-rbf", "reinforce-rbf"], bc_coef=1.0)
-    for m in crail.modules.values():
-        assert m.loss.behaviour_policy.actors is crail.mixture.actors
-        assert m.loss.behaviour_policy.mode == "stepwise"
+    assert crail.bc_policy.actors is crail.mixture.actors and crail.bc_policy.mode == "stepwise"
+    assert not any(hasattr(m.loss, "behaviour_policy") for m in crail.modules.values())  # the learner owns the targets
 
 
 def test_mixture_reads_the_trained_value_functions():
@@ -189,7 +188,7 @@ def test_compiled_update_matches_eager():
 def _mixture_calls(crail, batches):
     """The BC targets of ``[transitions, sequences]``, and the batch shape of every mixture call made for them."""
     calls = []
-    sampler = crail.modules["sac_rbf"].loss.behaviour_policy
+    sampler = crail.bc_policy
     hook = sampler.register_forward_hook(lambda mod, args, out: calls.append(out.shape))
     try:
         return calls, crail.add_bc_targets(batches, ["transitions", "sequences"])

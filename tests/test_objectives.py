@@ -9,7 +9,7 @@ from torchrl.data import Bounded
 from torchrl.objectives import DDPGLoss, SACLoss
 
 from crail_torchrl.modules import StochasticActor, make_actor, make_critic
-from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
+from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss, add_bc_targets
 
 OBS, ACT, N = 5, 3, 32
 SPEC = Bounded(-1.0, 1.0, (ACT,))
@@ -156,16 +156,16 @@ def test_sampled_kl_matches_closed_form():
     mu2, ls2 = torch.tensor([-0.2, 0.1, 0.4]), torch.tensor([0.1, -0.3, -0.7])
     behaviour = _constant_gaussian_actor(mu1, ls1)
     actor = _constant_gaussian_actor(mu2, ls2)
-    loss = SACBCLoss(actor, make_critic("RBF", "Q", OBS, ACT), bc_coef=2.0, behaviour_policy=behaviour, bc_num_samples=4)
-    data = transitions(n=5000)
-    out = loss(data)
+    loss = SACBCLoss(actor, make_critic("RBF", "Q", OBS, ACT), bc_coef=2.0)
+    data = transitions(n=20000)
+    out = loss(add_bc_targets(data, behaviour, keys=loss.tensor_keys))
     exact = _gaussian_kl(mu1, ls1.exp(), mu2, ls2.exp())
     # per-sample spread of log p1 - log p2, for a standard error of the estimate
     u = torch.tanh(mu1 + ls1.exp() * torch.randn(20000, ACT))
     from crail_torchrl.modules import squashed_normal_log_prob as lp
 
     diff = lp(mu1, ls1.exp(), u) - lp(mu2, ls2.exp(), u)
-    se = diff.std() / math.sqrt(5000 * 4)
+    se = diff.std() / math.sqrt(20000)
     assert abs(out["bc_kl"] - exact) < 4 * se, (out["bc_kl"], exact, se)
     assert abs(out["bc_kl"] - exact) / exact < 0.03
     torch.testing.assert_close(out["loss_bc"], 2.0 * out["bc_kl"])
@@ -225,10 +225,9 @@ def test_bc_mask_averages_the_kl_over_the_marked_states_only():
 def test_bc_gradient_reaches_only_the_actor():
     behaviour = make_actor("NN", "stochastic", OBS, SPEC)
     actor = make_actor("NN", "stochastic", OBS, SPEC)
-    loss = SACBCLoss(actor, make_critic("NN", "Q", OBS, ACT), make_critic("NN", "V", OBS), bc_coef=1.0, behaviour_policy=behaviour)
-    # the behaviour policy is not owned by the loss
-    assert not any(p is q for p in loss.parameters() for q in behaviour.parameters())
-    out = loss(transitions())
+    loss = SACBCLoss(actor, make_critic("NN", "Q", OBS, ACT), make_critic("NN", "V", OBS), bc_coef=1.0)
+    out = loss(add_bc_targets(transitions(), behaviour, keys=loss.tensor_keys))
+    assert not any(p.grad is not None for p in behaviour.parameters())  # the targets are constants
     out["loss_bc"].backward()
     for name, p in loss.named_parameters():
         has_grad = p.grad is not None and p.grad.abs().sum() > 0
@@ -395,7 +394,7 @@ def test_reinforce_masks_steps_after_done():
 @pytest.mark.parametrize("extreme", [-1e4, 1e4])
 def test_ratio_finite_for_extreme_log_densities(weighting, extreme):
     actor = make_actor("NN", "stochastic", OBS, SPEC)
-    loss = ISReinforceLoss(actor, make_critic("NN", "V", OBS), weighting=weighting, bc_coef=0.1, behaviour_policy=actor)
+    loss = ISReinforceLoss(actor, make_critic("NN", "V", OBS), weighting=weighting, bc_coef=0.1)
     B, T = 4, 300
     data = TensorDict(
         {
@@ -407,7 +406,7 @@ def test_ratio_finite_for_extreme_log_densities(weighting, extreme):
         },
         [B, T],
     )
-    out = loss(data)
+    out = loss(add_bc_targets(data, actor, keys=loss.tensor_keys))
     for k, v in out.items():
         assert torch.isfinite(v).all(), k
     total = out["loss_actor"] + out["loss_value"] + out["loss_bc"]

@@ -8,7 +8,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
 from crail_torchrl.learner.acting import ActingPolicy
@@ -16,6 +15,7 @@ from crail_torchrl.learner.module import ALGORITHMS, LearningModule, compile_per
 from crail_torchrl.modules import MixtureActor, StochasticActor, make_actor, make_critic
 from crail_torchrl.networks import PRESETS, RBF_LR, NormalizedRBF, fit_rbf_inputs
 from crail_torchrl.objectives import ArbiterLoss, DDPGBCLoss, ISReinforceLoss, SACBCLoss
+from crail_torchrl.objectives.bc_targets import pick_states, sample_bc_targets, write_bc_targets
 from crail_torchrl.utils import check_coef
 
 __all__ = ["ARBITER_DEFAULTS", "CRAIL", "DEFAULT_LR", "MIXING_SOURCES", "PAPER_MODULES",
@@ -143,6 +143,8 @@ class CRAIL:
         self.modules = {m.name: m for m in modules}
         self.arbiter = arbiter  # the critic behind Eq. 2's values (mixing_source="arbiter"), trained on transitions
         self.mixture = mixture
+        # pi_bar sampled afresh at replay states for every loss's BC term (Eq. 5, 16): the learner owns the targets
+        self.bc_policy = mixture.as_stepwise()
         self.seq_len = int(seq_len)
         self.bc_states = bc_states
         self.compile = compile
@@ -351,10 +353,7 @@ class CRAIL:
             names=[m.name for m in learning],
             scorer=None if arbiter is None else arbiter.loss,
         ).to(device)  # its own state is the offsets b of Eq. 2; the components were moved with their losses
-        bc_target = mixture.as_stepwise()
         for m in learning:
-            if m.algorithm != "fixed":
-                m.loss.set_behaviour_policy(bc_target)
             # the behaviour density in the ratios (Eq. 4): an episodic mixture (Alg. 2) acts with the module it
             # chose at x_0 for the whole episode, so the density of the window's actions, given that choice, is
             # pi_selected, not the per-step mixture; CLIS's truncated ratio is pi_i / pi_selected (docs/losses.md)
@@ -401,10 +400,14 @@ class CRAIL:
         return [f"{n}/{net}" for n, m in self.modules.items() for net in fit_rbf_inputs(m.loss, obs, action, **kwargs)]
 
     def update_module(self, name: str, batch: TensorDictBase) -> TensorDictBase:
-        """Trains module ``name`` alone, one step on ``batch``."""
+        """Trains module ``name`` alone, one step on ``batch`` (its BC targets drawn from the mixture first when
+        the batch holds none: :meth:`update` draws them once for every module)."""
         if name not in self.modules:
             raise ValueError(f"Unknown module {name!r}; modules: {list(self.modules)}.")
         module = self.modules[name]
+        if (module.algorithm != "fixed" and module.loss.bc_active
+                and module.loss.tensor_keys.bc_action not in batch.keys(True)):
+            batch = self.add_bc_targets(batch, module.data)
         if module.data == "sequences":
             batch = self._as_sequences(batch)
         return module.update(batch)
@@ -468,58 +471,24 @@ class CRAIL:
         for i, (b, kind) in enumerate(zip(batch, data)):
             users = [m for m in self.modules.values() if m.data == kind and m.algorithm != "fixed" and m.loss.bc_active]
             if b is not None and users:
-                todo.append((i, users[0].loss.tensor_keys, users[0].loss.behaviour_policy))
+                todo.append((i, users[0].loss.tensor_keys))
         if not todo:
             return out
-        sampler = todo[0][2]
-        if any(t[2] is not sampler for t in todo):  # behaviour policies set by hand: one call each
-            for i, keys, policy in todo:
-                states = self._states(policy, out[i])
-                pick = self._pick(states)
-                action, log_prob = self._sample_bc(policy, states if pick is None else states[pick])
-                out[i] = self._set_bc_targets(out[i], keys, action, log_prob, pick)
-            return out
-        states = [self._states(sampler, out[i]) for i, _, _ in todo]
-        picks = [self._pick(s) for s in states]
+        policy = self.bc_policy
+        states = [out[i].select(*policy.in_keys, strict=False).reshape(-1) for i, _ in todo]  # the batches stay as they are
+        picks = [pick_states(s.numel(), self.bc_states, s.device) for s in states]
         chosen = [s if p is None else s[p] for s, p in zip(states, picks)]
-        action, log_prob = self._sample_bc(sampler, torch.cat(chosen) if len(chosen) > 1 else chosen[0])
+        action, log_prob = self._sample_bc(policy, torch.cat(chosen) if len(chosen) > 1 else chosen[0])
         sizes = [s.numel() for s in chosen]
-        for (i, keys, _), a, lp, p in zip(todo, action.split(sizes), log_prob.split(sizes), picks):
-            out[i] = self._set_bc_targets(out[i], keys, a, lp, p)
+        for (i, keys), a, lp, p in zip(todo, action.split(sizes), log_prob.split(sizes), picks):
+            out[i] = write_bc_targets(out[i], keys, a, lp, p)
         return out
 
-    def _pick(self, states: TensorDictBase) -> torch.Tensor | None:
-        """``bc_states`` indices drawn without replacement, or ``None`` for every state."""
-        n = states.numel()
-        if self.bc_states is None or n <= self.bc_states:
-            return None
-        return torch.randperm(n, device=states.device)[: self.bc_states]
-
-    @staticmethod
-    def _states(sampler: TensorDictModuleBase, batch: TensorDictBase) -> TensorDictBase:
-        return batch.select(*sampler.in_keys, strict=False).reshape(-1)  # new containers: the batch is not written to
-
-    @staticmethod
-    def _set_bc_targets(
-        batch: TensorDictBase, keys: Any, action: torch.Tensor, log_prob: torch.Tensor, pick: torch.Tensor | None = None
-    ) -> TensorDictBase:
-        batch = batch.clone(False)
-        if pick is not None:  # targets at the picked states only; bc_mask says which
-            n = batch.numel()
-            full_action, full_log_prob = action.new_zeros(n, *action.shape[1:]), log_prob.new_zeros(n)
-            full_action[pick], full_log_prob[pick] = action, log_prob
-            mask = torch.zeros(n, dtype=torch.bool, device=action.device)
-            mask[pick] = True
-            batch.set(keys.bc_mask, mask.reshape(batch.shape))
-            action, log_prob = full_action, full_log_prob
-        batch.set(keys.bc_action, action.reshape(*batch.shape, *action.shape[1:]))
-        batch.set(keys.bc_log_prob, log_prob.reshape(batch.shape))
-        return batch
-
-    def _sample_behaviour(self, sampler: TensorDictModuleBase, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        with set_exploration_type(ExplorationType.RANDOM):
-            td = sampler(td)
-        return td.get("action"), td.get("action_log_prob")
+    def _sample_behaviour(self, policy: TensorDictModuleBase, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        action, log_prob = sample_bc_targets(policy, td)
+        if log_prob is None:
+            raise KeyError(f"the BC policy {type(policy).__name__} wrote no 'action_log_prob'.")
+        return action, log_prob
 
     def _as_sequences(self, batch: TensorDictBase) -> TensorDictBase:
         if batch.ndim == 2:

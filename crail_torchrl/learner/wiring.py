@@ -1,4 +1,4 @@
-"""A mixture of losses' policies, wired both ways: V_i from each loss (Eq. 2), the BC target of each loss (Eq. 5)."""
+"""A mixture of losses' policies: its V_i from each loss (Eq. 2); the losses' BC targets are drawn from it (Eq. 5)."""
 from __future__ import annotations
 
 from typing import Mapping, Sequence
@@ -6,7 +6,7 @@ from typing import Mapping, Sequence
 from torchrl.objectives import LossModule
 
 from crail_torchrl.modules import MixtureActor
-from crail_torchrl.objectives import ArbiterLoss, BehaviourCloningMixin
+from crail_torchrl.objectives import ArbiterLoss
 
 __all__ = ["make_mixture"]
 
@@ -15,16 +15,15 @@ def make_mixture(
     losses: Mapping[str, LossModule] | Sequence[LossModule], *, beta: float = 1.0, mode: str = "stepwise",
     arbiter: ArbiterLoss | None = None,
 ) -> MixtureActor:
-    """The mixture pi_bar of the losses' policies, set as the behaviour policy of every loss.
+    """The mixture pi_bar of the losses' policies.
 
     The mixture reads V_i from each loss (``loss.state_value_network()``: the
-    parameters the loss trains), and each loss samples its BC targets from the
-    mixture: the two depend on each other. Build the losses first, with no
-    behaviour policy, then call this; it sets ``loss.behaviour_policy =
-    mixture.as_stepwise()`` on every loss with a BC term (replacing any set
-    before). A loss built afterwards (a demonstrator's, say) takes the
-    mixture the same way: ``behaviour_policy=mixture.as_stepwise()`` in its
-    constructor, or by assignment.
+    parameters the loss trains). The losses' BC targets are actions of the
+    mixture at replay states: draw them once per batch with
+    ``add_bc_targets(batch, mixture.as_stepwise(), keys=loss.tensor_keys)``
+    (the stepwise view, whatever the mixture's mode: Eq. 5 and 16 use pi_bar
+    at each state) and give the same batch to every loss, as
+    :class:`~crail_torchrl.learner.CRAIL` does.
 
     Args:
         losses: name -> loss, or a sequence of losses (named ``module_<i>``):
@@ -43,14 +42,21 @@ def make_mixture(
         >>> from torchrl.data import Bounded
         >>> from crail_torchrl.learner import make_mixture
         >>> from crail_torchrl.modules import make_actor, make_critic
-        >>> from crail_torchrl.objectives import DDPGBCLoss, SACBCLoss
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from crail_torchrl.objectives import DDPGBCLoss, SACBCLoss, add_bc_targets
         >>> spec = Bounded(-1.0, 1.0, (2,))
         >>> sac = SACBCLoss(make_actor("RBF", "stochastic", 3, spec), make_critic("RBF", "Q", 3, 2),
         ...                 make_critic("RBF", "V", 3), bc_coef=0.1)
         >>> dpg = DDPGBCLoss(make_actor("RBF", "deterministic", 3, spec), make_critic("RBF", "Q", 3, 2), bc_coef=0.1)
         >>> mixture = make_mixture({"sac": sac, "dpg": dpg}, beta=0.05)
-        >>> sac.behaviour_policy is mixture, mixture.names
-        (True, ['sac', 'dpg'])
+        >>> batch = TensorDict({"observation": torch.randn(8, 3), "action": spec.rand((8,)),
+        ...     "next": {"observation": torch.randn(8, 3), "reward": torch.randn(8, 1),
+        ...              "done": torch.zeros(8, 1, dtype=torch.bool), "terminated": torch.zeros(8, 1, dtype=torch.bool)}}, [8])
+        >>> batch = add_bc_targets(batch, mixture.as_stepwise(), keys=sac.tensor_keys)  # one draw for both losses
+        >>> total = sum(v for loss in (sac, dpg) for k, v in loss(batch).items() if k.startswith("loss_"))
+        >>> mixture.names, batch["bc_action"].shape
+        (['sac', 'dpg'], torch.Size([8, 2]))
     """
     if isinstance(losses, Mapping):
         names, losses = list(losses), list(losses.values())
@@ -70,8 +76,4 @@ def make_mixture(
     mixture = MixtureActor(
         actors, [loss.state_value_network() for loss in losses], beta=beta, mode=mode, names=names, scorer=arbiter,
     )
-    target = mixture.as_stepwise()
-    for loss in losses:
-        if isinstance(loss, BehaviourCloningMixin):
-            loss.set_behaviour_policy(target)
     return mixture

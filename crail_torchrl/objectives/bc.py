@@ -9,19 +9,13 @@ Only ``log pi_i`` depends on the module's parameters, so the gradient is that
 of the cross-entropy ``-E[log pi_i(u|x)]``; ``log pi_bar`` only makes the
 reported value a KL.
 
-The targets come from one of two places:
-
-- precomputed targets under ``tensor_keys.bc_action`` (and optionally
-  ``tensor_keys.bc_log_prob``) in the batch, for a behaviour policy of your
-  own, a demonstrator say, or to share one sample among several losses
-  (the CRAIL learner does). When present they are used. A boolean
-  ``tensor_keys.bc_mask`` of the batch's shape, when present, says which
-  states carry targets: the KL is then averaged over those states only
-  (the learner's ``bc_states`` option);
-- otherwise a behaviour-policy module given to the loss (``behaviour_policy=``): any
-  TensorDict module that, under ``ExplorationType.RANDOM``, writes an
-  ``"action"`` and, ideally, its ``"action_log_prob"``, such as
-  :class:`~crail_torchrl.modules.MixtureActor`. The loss samples from it.
+The loss only reads its targets, from its batch: ``tensor_keys.bc_action`` (and optionally
+``tensor_keys.bc_log_prob``; without it the loss reports a cross-entropy, not a KL). A boolean
+``tensor_keys.bc_mask`` of the batch's shape, when present, says which states carry targets: the
+KL is then averaged over those states only (the learner's ``bc_states`` option). The targets are
+drawn in one place, :mod:`crail_torchrl.objectives.bc_targets`: by the CRAIL learner once per batch
+for every loss that trains on it, and in a pipeline of your own by
+:func:`~crail_torchrl.objectives.add_bc_targets` (a mixture, a demonstrator, any policy).
 """
 from __future__ import annotations
 
@@ -30,7 +24,6 @@ from typing import TYPE_CHECKING, Any, Callable
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from crail_torchrl.compat import AssignmentHook, get_unregistered, set_unregistered
 from crail_torchrl.modules.densities import ACTION_EPS, squashed_normal_log_prob
@@ -96,20 +89,13 @@ class BehaviourCloningMixin(_LossBase):
     actor_network: Any
     actor_network_params: Any
 
-    def _init_bc(self, bc_coef: float, behaviour_policy: TensorDictModuleBase | None, bc_num_samples: int) -> None:
+    def _init_bc(self, bc_coef: float) -> None:
         self.register_buffer("bc_coef", torch.tensor(check_coef("bc_coef", bc_coef)))
         set_unregistered(self, "_bc_active", self.bc_coef.item() > 0)
         self.register_load_state_dict_post_hook(_refresh_bc_active)
         self.register_load_state_dict_pre_hook(_keep_bc_coef_if_absent)
-        if int(bc_num_samples) < 1:
-            raise ValueError(f"bc_num_samples must be an integer >= 1, got {bc_num_samples!r}.")
-        self.bc_num_samples = int(bc_num_samples)
-        self.set_behaviour_policy(behaviour_policy)
 
     def _assign(self, name: str, value: Any) -> tuple[bool, Any]:
-        if name == "behaviour_policy":  # a module assigned here must not become a submodule of the loss
-            self.set_behaviour_policy(value)
-            return True, value
         if name == "bc_coef" and "bc_coef" in get_unregistered(self, "_buffers", {}):
             value = check_coef("bc_coef", value.item() if torch.is_tensor(value) else value)
             set_unregistered(self, "_bc_active", value > 0)
@@ -120,51 +106,18 @@ class BehaviourCloningMixin(_LossBase):
         """Whether ``bc_coef`` > 0: the BC term is computed (a Python bool, read without a device sync)."""
         return get_unregistered(self, "_bc_active", False)
 
-    @property
-    def behaviour_policy(self) -> TensorDictModuleBase | None:
-        """The module the BC targets are sampled from (``None``: read them from the batch).
-
-        Assign it (``loss.behaviour_policy = mixture``) or pass it to the constructor; see
-        :meth:`set_behaviour_policy`.
-        """
-        return get_unregistered(self, "_behaviour_policy")
-
-    def set_behaviour_policy(self, module: TensorDictModuleBase | None) -> None:
-        """Sets the behaviour policy the BC targets are sampled from.
-
-        It is kept out of the ``nn.Module`` registry: it holds the other
-        modules' parameters, which this loss must neither own nor train.
-
-        Raises:
-            TypeError: if ``module`` is neither ``None`` nor a TensorDict module (with ``in_keys``).
-        """
-        if module is not None and not (callable(module) and hasattr(module, "in_keys")):
-            raise TypeError(
-                f"{type(self).__name__}.behaviour_policy must be a TensorDict module (with in_keys) that writes "
-                f"'action' and 'action_log_prob', or None; got {type(module).__name__}."
-            )
-        set_unregistered(self, "_behaviour_policy", module)
-
     def _bc_targets(self, states: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Actions ``[K, *batch, d]`` from the behaviour policy and their log-probs ``[K, *batch]``."""
+        """The batch's BC actions ``[1, *batch, d]`` and their log-probs ``[1, *batch]`` (or ``None``)."""
         keys = self.tensor_keys
-        policy = self.behaviour_policy
-        if keys.bc_action in states.keys(True):  # precomputed targets win over sampling
-            action = states.get(keys.bc_action).unsqueeze(0)
-            log_prob = states.get(keys.bc_log_prob, None)
-            return action, (None if log_prob is None else log_prob.unsqueeze(0))
-        if policy is not None:
-            k = self.bc_num_samples
-            td = states.select(*policy.in_keys, strict=False)
-            td = td.unsqueeze(0).expand(k, *td.batch_size).clone()
-            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-                td = policy(td)
-            return td.get("action"), td.get("action_log_prob", None)
-        raise KeyError(
-            f"{type(self).__name__}: bc_coef={self.bc_coef.item()} > 0 needs BC targets: set loss.behaviour_policy = "
-            f"<a mixture or demonstrator> (or make_mixture(...)), or put behaviour actions under {keys.bc_action!r} "
-            f"in the batch."
-        )
+        if keys.bc_action not in states.keys(True):
+            raise KeyError(
+                f"{type(self).__name__}: bc_coef={self.bc_coef.item()} > 0 needs BC targets under {keys.bc_action!r} "
+                f"in the batch: batch = add_bc_targets(batch, policy, keys=loss.tensor_keys) "
+                f"(crail_torchrl.objectives; policy: a mixture's as_stepwise(), a demonstrator), or set bc_coef=0."
+            )
+        action = states.get(keys.bc_action).unsqueeze(0)
+        log_prob = states.get(keys.bc_log_prob, None)
+        return action, (None if log_prob is None else log_prob.unsqueeze(0))
 
     def _bc_mean(self, states: TensorDictBase) -> Callable[[torch.Tensor], torch.Tensor]:
         """The mean over the states that carry BC targets: all of them, or those of

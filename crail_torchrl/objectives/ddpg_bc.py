@@ -50,10 +50,7 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMi
         bc_coef (float): eta >= 0. Defaults to 0.
             A registered buffer, schedulable in torchrl's way (``_schedulable_buffers``):
             ``loss.bc_coef = 0.05`` writes it in place, and ``state_dict`` saves it.
-        behaviour_policy (TensorDictModuleBase, optional): where BC targets
-            are sampled; without it they are read from ``tensor_keys.bc_action``.
-            Assignable later: ``loss.behaviour_policy = mixture`` (or ``make_mixture``).
-        bc_num_samples (int): behaviour actions per state. Defaults to 1.
+        The BC targets are read from the batch (``tensor_keys.bc_action``; ``add_bc_targets``).
 
     Examples:
         >>> import torch
@@ -127,8 +124,6 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMi
         delay_value: bool = True,
         gamma: float = 0.99,
         bc_coef: float = 0.0,
-        behaviour_policy: TensorDictModuleBase | None = None,
-        bc_num_samples: int = 1,
     ) -> None:
         super().__init__()
         self.loss_function = check_loss_function(loss_function)
@@ -136,7 +131,7 @@ class DDPGBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMi
         self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
         self.convert_to_functional(value_network, "value_network", create_target_params=delay_value)
         self.gamma = float(gamma)
-        self._init_bc(bc_coef, behaviour_policy, bc_num_samples)
+        self._init_bc(bc_coef)
 
     # ------------------------------------------------------------ torchrl API
     @property

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule, ValueEstimators
 
@@ -164,9 +164,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         bc_coef (float): eta >= 0. Defaults to 0.
             A registered buffer, schedulable in torchrl's way (``_schedulable_buffers``):
             ``loss.bc_coef = 0.05`` writes it in place, and ``state_dict`` saves it.
-        behaviour_policy (TensorDictModuleBase, optional): where BC targets are sampled.
-            Assignable later: ``loss.behaviour_policy = mixture`` (or ``make_mixture``).
-        bc_num_samples (int): behaviour actions per state. Defaults to 1.
+        The BC targets are read from the batch (``tensor_keys.bc_action``; ``add_bc_targets``).
 
     Examples:
         >>> import torch
@@ -247,8 +245,6 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         value_loss: str = "target",
         bootstrap: bool | None = None,
         bc_coef: float = 0.0,
-        behaviour_policy: TensorDictModuleBase | None = None,
-        bc_num_samples: int = 1,
     ) -> None:
         super().__init__()
         if weighting not in WEIGHTINGS:
@@ -274,7 +270,7 @@ class ISReinforceLoss(BoundNetworks, CheckedInputs, BehaviourCloningMixin, LossM
         self.max_log_ratio = check_coef("max_log_ratio", max_log_ratio)
         self.baseline = baseline
         self.value_loss = value_loss
-        self._init_bc(bc_coef, behaviour_policy, bc_num_samples)
+        self._init_bc(bc_coef)
 
     # the returns of Eq. 3-4 are Monte Carlo (TD(1)) returns, importance-weighted, computed by the loss itself
     default_value_estimator = ValueEstimators.TD1

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
@@ -72,29 +72,25 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         bc_coef (float): eta >= 0 (Eq. 17). Defaults to 0.
             A registered buffer, schedulable in torchrl's way (``_schedulable_buffers``):
             ``loss.bc_coef = 0.05`` writes it in place, and ``state_dict`` saves it.
-        behaviour_policy (TensorDictModuleBase, optional): the module the BC
-            targets are sampled from, e.g. a ``MixtureActor``. Without it the
-            targets are read from ``tensor_keys.bc_action`` in the batch.
-            Assignable later: ``loss.behaviour_policy = mixture`` (or ``make_mixture``).
-        bc_num_samples (int): behaviour actions per state. Defaults to 1.
+        The BC targets are read from the batch (``tensor_keys.bc_action``; ``add_bc_targets``).
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl.data import Bounded
         >>> from crail_torchrl.modules import make_actor, make_critic
-        >>> from crail_torchrl.objectives import SACBCLoss
+        >>> from crail_torchrl.objectives import SACBCLoss, add_bc_targets
         >>> spec = Bounded(-1.0, 1.0, (2,))
         >>> actor = make_actor("RBF", "stochastic", 3, spec)
         >>> demo = make_actor("RBF", "stochastic", 3, spec)
         >>> loss = SACBCLoss(actor, make_critic("RBF", "Q", 3, 2), make_critic("RBF", "V", 3),
-        ...                  bc_coef=0.5, behaviour_policy=demo)
+        ...                  bc_coef=0.5)
         >>> data = TensorDict({
         ...     "observation": torch.randn(8, 3), "action": spec.rand((8,)),
         ...     ("next", "observation"): torch.randn(8, 3), ("next", "reward"): torch.randn(8, 1),
         ...     ("next", "done"): torch.zeros(8, 1, dtype=torch.bool),
         ...     ("next", "terminated"): torch.zeros(8, 1, dtype=torch.bool)}, [8])
-        >>> out = loss(data)
+        >>> out = loss(add_bc_targets(data, demo, keys=loss.tensor_keys))  # u ~ demo at the replay states
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_actor', 'loss_alpha', 'loss_bc', 'loss_qvalue', 'loss_value']
         >>> sum(v for k, v in out.items() if k.startswith("loss_")).backward()
@@ -160,8 +156,6 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         gamma: float = 0.99,
         mixing_value: str = "soft",
         bc_coef: float = 0.0,
-        behaviour_policy: TensorDictModuleBase | None = None,
-        bc_num_samples: int = 1,
     ) -> None:
         super().__init__()
         if int(num_qvalue_nets) < 1:
@@ -203,7 +197,7 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         # running mean of the policy entropy at replay states, for mixing_value="no_entropy"
         self.register_buffer("entropy_mean", torch.tensor(float("nan")))
         self.gamma = float(gamma)
-        self._init_bc(bc_coef, behaviour_policy, bc_num_samples)
+        self._init_bc(bc_coef)
 
     # ------------------------------------------------------------ torchrl API
     @property
