@@ -275,9 +275,9 @@ def _leaves(tree: Any, prefix: str = "") -> list[str]:
 
 def check_schema(cfg: DictConfig) -> None:
     """Every key's type and choices (:data:`SCHEMA`), and no key that the schema does not know."""
-    tree = OmegaConf.to_container(cfg, resolve=True)
+    run_keys = [str(k) for k in cfg.keys() if k != "hydra"]  # hydra's own node (return_hydra_config) is not the run's
+    tree = OmegaConf.to_container(OmegaConf.masked_copy(cfg, run_keys), resolve=True)
     assert isinstance(tree, dict)
-    tree.pop("hydra", None)
     unknown = [key for key in _leaves(tree) if key not in SCHEMA]
     if unknown:
         raise ValueError(f"Unknown config keys {unknown}: not in recipes/config/ (crail_torchrl.recipe.config.SCHEMA).")
