@@ -11,7 +11,7 @@ experiment:
   weighting: per_decision_self_normalized
   value_loss: weighted
 seed: 0
-run_dir: /tmp/gn/cpg6
+run_dir: runs/cpg_halfcheetah_gymnasium_s0
 env:
   task: halfcheetah
   backend: gymnasium
@@ -19,6 +19,7 @@ env:
 agent:
   beta: 0.05
   bc_coef: 0.1
+  bc_states: null
   gamma: 0.99
   tau: 0.005
   seq_len: 300
@@ -32,6 +33,7 @@ agent:
     dpg: 0.001
     reinforce: 0.0001
     fixed: 0.003
+    arbiter: 0.0003
     sac_rbf: 0.01
     sac2_rbf: 0.01
     dpg_rbf: 0.001
@@ -39,6 +41,17 @@ agent:
   rbf_fit_frames: 1000
   num_qvalue_nets: 1
   mixing_value: soft
+  mixing_source: own
+  arbiter:
+    preset: NN256
+    num_qvalue_nets: 1
+    samples: 0
+    bootstrap: module
+    scale: none
+    gap_decay: 0.99
+  calibrate:
+    every_frames: 0
+    episodes: 1
   weighting: per_decision_self_normalized
   value_loss: target
   truncation: 10.0
@@ -46,9 +59,23 @@ agent:
     reinforce: 10.0
 collector:
   total_frames: 6000
+  num_envs: 1
+  parallel: true
+  workers: 1
   frames_per_batch: 50
   updates_per_frame: 1.0
   init_random_frames: 0
+  max_seconds: null
+learner:
+  mode: sync
+  backend: processes
+  groups: approximator
+  sync_every: 50
+  ray_init:
+    address: local
+    num_cpus: null
+    include_dashboard: false
+    _node_ip_address: 127.0.0.1
 buffer:
   capacity: 1000000
   batch_size: 256
@@ -56,11 +83,19 @@ eval:
   every_frames: 2000
   episodes: 2
   max_episode_steps: 1000
+  same_initial_states: false
+  stochastic_modules: false
+  video: false
+  video_modules: false
+  video_width: 256
+  video_height: 192
+  video_frame_skip: 2
+  video_fps: null
 checkpoint:
   every_frames: 2000
 logger:
   backend: csv
-  progress: false
+  progress: true
 mass_change:
   frame: null
   body: torso
