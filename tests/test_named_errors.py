@@ -1,6 +1,7 @@
 """Bad batches and bad values get errors that name the key or tensor and the module; nothing changes."""
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
 
@@ -12,6 +13,17 @@ from crail_torchrl.utils import NonFiniteInputError
 OBS, ACT = 5, 3
 SPEC = Bounded(-1.0, 1.0, (ACT,))
 NAMES = {"sac": "SACBCLoss", "sac2": "SACBCLoss", "ddpg": "DDPGBCLoss", "reinforce": "ISReinforceLoss"}
+
+
+class MatmulCount(TorchDispatchMode):
+    """Counts the matrix products dispatched while active (every network layer is one)."""
+
+    count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.__name__.split(".")[0] in ("mm", "addmm", "bmm", "matmul", "linear"):
+            self.count += 1
+        return func(*args, **(kwargs or {}))
 
 
 def make(cls):
@@ -51,10 +63,14 @@ def test_a_non_finite_input_is_named_before_anything_is_computed(cls, key):
     loss = make(cls)
     data = batch(cls)
     data.get(key).view(-1)[0] = float("nan")
-    before = [p.detach().clone() for p in loss.parameters()]
-    with pytest.raises(NonFiniteInputError, match=rf"^{NAMES[cls]}: {key!r} holds 1 non-finite".replace("(", r"\(").replace(")", r"\)")):
-        loss(data)
-    assert all(torch.equal(a, b) for a, b in zip(before, loss.parameters()))
+    message = rf"^{NAMES[cls]}: {key!r} holds 1 non-finite".replace("(", r"\(").replace(")", r"\)")
+    with MatmulCount() as failing:
+        with pytest.raises(NonFiniteInputError, match=message):
+            loss(data)
+    assert failing.count == 0  # named before any network ran
+    with MatmulCount() as good:
+        loss(batch(cls))
+    assert good.count > 0  # the count does see the networks of a forward
 
 
 def test_the_replay_buffer_refuses_non_finite_frames_and_stores_nothing():

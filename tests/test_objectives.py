@@ -9,6 +9,7 @@ from torchrl.data import Bounded
 from torchrl.objectives import DDPGLoss, SACLoss
 
 from crail_torchrl.modules import StochasticActor, make_actor, make_critic
+from crail_torchrl.modules.densities import squashed_normal_log_prob, squashed_normal_sample
 from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss, add_bc_targets
 
 OBS, ACT, N = 5, 3, 32
@@ -254,9 +255,23 @@ def test_sac_state_value_reads_the_trained_parameters():
         for p in loss.value_network_params.values(True, True):
             p.fill_(0.7)
     torch.testing.assert_close(loss.state_value(transitions()), torch.full((N, 1), 0.7))
-    # v2: a finite estimate from the Q networks
-    loss2 = SACBCLoss(actor, make_critic("NN", "Q", OBS, ACT))
-    assert torch.isfinite(loss2.state_value(transitions())).all()
+    # v2: E_{u~pi}[min_j Q_j(x, u) - alpha log pi(u|x)], here with two constant Q networks (1.0 and 2.0)
+    loss2 = SACBCLoss(actor, make_critic("NN", "Q", OBS, ACT), num_qvalue_nets=2)
+    with torch.no_grad():
+        for p in loss2.qvalue_network_params.values(True, True):
+            p.zero_()
+            if p.shape == (2, 1):  # the output layer's bias of each Q network
+                p.copy_(torch.tensor([[1.0], [2.0]]))
+    data = transitions(n=4)
+    torch.manual_seed(0)
+    value = loss2.state_value(data, num_samples=4000)
+    loc, scale = actor.dist_params(data)  # an independent Monte Carlo estimate of E[log pi(u|x)] at each state
+    u = squashed_normal_sample(loc.expand(20000, *loc.shape), scale)
+    log_pi = squashed_normal_log_prob(loc, scale, u)  # [20000, 4]
+    expected = 1.0 - loss2.alpha * log_pi.mean(0)
+    se = loss2.alpha * log_pi.std(0) * (1 / 4000 + 1 / 20000) ** 0.5
+    assert ((value.squeeze(-1) - expected).abs() < 5 * se + 1e-4).all(), (value.squeeze(-1), expected, se)
+    assert (value.squeeze(-1) - expected).abs().max() < 0.5 * (2.0 - 1.0)  # the min of the two, not the mean or max
 
 
 @pytest.mark.parametrize("cls", ["sac", "ddpg", "reinforce"])
