@@ -156,8 +156,8 @@ class MixtureActor(TensorDictModuleBase):
         self.component_key = component_key
         self.weights_key = weights_key
         self.values_key = values_key
-        # the scorer is trained by its owner (the learner); a tuple keeps it out of the module registry
-        self._scorer = () if scorer is None else (scorer,)
+        # the scorer is trained by its owner (the learner): a reference, not a submodule (compat.py)
+        set_unregistered(self, "_scorer", scorer)
         if scorer is not None:
             scorer.beta = self.beta
         in_keys = []
@@ -189,7 +189,7 @@ class MixtureActor(TensorDictModuleBase):
     @property
     def scorer(self) -> Any:
         """The source of Eq. 2's values when it is not each component's own V_i (``None``: the paper's)."""
-        return self._scorer[0] if self._scorer else None
+        return self._scorer
 
     def as_stepwise(self) -> "MixtureActor":
         """The same mixture (shared components and beta) in stepwise mode.

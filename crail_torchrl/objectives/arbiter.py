@@ -38,6 +38,7 @@ from torchrl.objectives import LossModule, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value.functional import td0_return_estimate
 
+from crail_torchrl.compat import set_unregistered
 from crail_torchrl.utils import check_coef
 
 __all__ = ["ARBITER_BOOTSTRAPS", "ARBITER_SCALES", "ArbiterLoss"]
@@ -158,9 +159,9 @@ class ArbiterLoss(LossModule):
         self.beta = check_coef("beta", beta)
         self.num_qvalue_nets, self.samples, self.bootstrap, self.scale = num_qvalue_nets, samples, bootstrap, scale
         self.gap_decay, self.loss_function, self.names = float(gap_decay), loss_function, names
-        # the actors belong to their modules: a ModuleList of them here would put their parameters in
-        # this loss's optimiser; a tuple is an attribute that nn.Module does not register
-        self._actors = tuple(actors)
+        # the actors belong to their modules: registered here, their parameters would join this loss's
+        # optimiser; a reference, not a submodule (compat.py)
+        set_unregistered(self, "_actors", actors)
         outputs = self._outputs(qvalue_network)
         wanted = len(actors) if bootstrap == "module" else 1
         if outputs is not None and outputs != wanted:
