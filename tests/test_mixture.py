@@ -160,6 +160,70 @@ def test_episodic_mode_errors():
     assert mixture.as_stepwise().make_tensordict_primer() is None
 
 
+def test_held_selection_reselects_every_k_steps_of_each_episode_across_batches():
+    torch.manual_seed(0)
+    base = make_env("halfcheetah", seed=0, max_episode_steps=11)
+    obs_dim = base.observation_spec["observation"].shape[-1]
+    spec = base.full_action_spec["action"]
+    actors = [make_actor("RBF", "stochastic", obs_dim, spec) for _ in range(3)]
+    mixture = MixtureActor(actors, [make_critic("RBF", "V", obs_dim) for _ in range(3)], beta=0.0, hold_steps=4)
+    env = base.append_transform(mixture.make_tensordict_primer())
+    data = _collect(env, mixture, 5, 110)  # 5 frames a batch, 11 steps an episode: holds straddle batches
+    step = data["step_count"].reshape(-1)
+    component = data["mixture_component"].reshape(10, 11)
+    # steps 0-3, 4-7 and 8-10 of every episode are one component each
+    for start, stop in ((0, 4), (4, 8), (8, 11)):
+        assert (component[:, start:stop] == component[:, start:start + 1]).all(), component
+    torch.testing.assert_close(data["mixture_held_steps"].reshape(-1), step % 4 + 1)
+    # it does reselect: with uniform weights over 3, the 30 holds are not all one component
+    assert len(set(component[:, [0, 4, 8]].reshape(-1).tolist())) == 3
+    # the stored density is still pi_bar's at the state (Eq. 1), not the held component's
+    torch.testing.assert_close(mixture.log_prob(data, data["action"]), data["action_log_prob"])
+
+
+def test_held_selection_rule_by_hand_greedy_and_stochastic():
+    actors, values = three_components((0.0, 1.0, 5.0))  # component 2 is the most probable
+    mixture = MixtureActor(actors, values, beta=1.0, hold_steps=3)
+
+    def step(previous, held, is_init):
+        td = states(3).update({"mixture_component": torch.tensor(previous), "mixture_held_steps": torch.tensor(held),
+                               "is_init": torch.tensor(is_init).unsqueeze(-1)})
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = mixture(td)
+        return out["mixture_component"].tolist(), out["mixture_held_steps"].tolist()
+
+    # held 1 and 2 steps: kept; held 3 steps: the greedy choice (2); an episode start: chosen afresh
+    assert step([0, 0, 1], [1, 2, 3], [False, False, False]) == ([0, 0, 2], [2, 3, 1])
+    assert step([0, 1, -1], [2, 1, 0], [True, False, False]) == ([2, 1, 2], [1, 2, 1])
+    # the BC target's view reselects at every step and carries nothing
+    view = mixture.as_stepwise()
+    assert view.hold_steps == 1 and mixture.hold_steps == 3
+    assert "mixture_held_steps" not in view.in_keys + view.out_keys and "mixture_component" not in view.in_keys
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert (view(states(4))["mixture_component"] == 2).all()
+    assert "mixture_held_steps" not in view(states(4)).keys()
+
+
+@pytest.mark.parametrize("hold,mode,message", [
+    (0, "stepwise", r"hold_steps must be an integer >= 1 \(1: reselect at every step\), got 0"),
+    (2.5, "stepwise", r"hold_steps must be an integer >= 1 .* got 2.5"),
+    (True, "stepwise", r"hold_steps must be an integer >= 1 .* got True"),
+    (5, "episodic", r"hold_steps=5 applies to mode='stepwise'; mode='episodic' holds its choice for the whole episode"),
+])
+def test_bad_hold_steps_are_named(hold, mode, message):
+    with pytest.raises(ValueError, match=message):
+        MixtureActor(*three_components(), hold_steps=hold, mode=mode)
+
+
+def test_held_selection_needs_its_carried_keys():
+    mixture = MixtureActor(*three_components(), hold_steps=2)
+    with pytest.raises(KeyError, match="hold_steps=2 needs 'is_init'.*InitTracker"):
+        mixture(states(2))
+    mid = states(2).update({"is_init": torch.zeros(2, 1, dtype=torch.bool)})
+    with pytest.raises(KeyError, match="hold_steps=2 carries the chosen component under 'mixture_component'"):
+        mixture(mid)
+
+
 def test_as_stepwise_shares_components_and_beta():
     actors, values = three_components()
     mixture = MixtureActor(actors, values, beta=0.3, mode="episodic")

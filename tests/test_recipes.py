@@ -40,7 +40,7 @@ def scalar_rows(run_dir, name):
     return [tuple(float(x) for x in line.split(",")) for line in path.read_text().splitlines()]
 
 
-EXPERIMENTS = ["crail", "clis", "clis_original", "single", "mass_change", "cpg", "sac2_rbf"]
+EXPERIMENTS = ["crail", "clis", "clis_original", "single", "mass_change", "cpg", "sac2_rbf", "cpg_sac"]
 
 
 @pytest.mark.parametrize("backend", ["gymnasium", "dm_control"])

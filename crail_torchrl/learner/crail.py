@@ -169,6 +169,7 @@ class CRAIL:
         beta: float = 1.0,
         bc_coef: float = 1.0,
         mode: str = "stepwise",
+        hold_steps: int = 1,
         gamma: float = 0.99,
         tau: float = 0.005,
         seq_len: int = 300,
@@ -205,6 +206,8 @@ class CRAIL:
             beta (float): inverse temperature of Eq. 2, >= 0.
             bc_coef (float): eta of Eq. 6 and 17, >= 0 (0 gives CLIS).
             mode (str): ``"stepwise"`` (Alg. 1) or ``"episodic"`` (Alg. 2).
+            hold_steps (int): stepwise only: a selected module acts for this many steps before the
+                next selection (1, Alg. 1: every step; see ``MixtureActor``).
             gamma (float): discount. tau (float): target smoothing,
                 ``theta_bar <- (1 - tau) theta_bar + tau theta``.
             seq_len (int): T of the sequences (300 in the paper).
@@ -352,12 +355,15 @@ class CRAIL:
             mode=mode,
             names=[m.name for m in learning],
             scorer=None if arbiter is None else arbiter.loss,
+            hold_steps=hold_steps,
         ).to(device)  # its own state is the offsets b of Eq. 2; the components were moved with their losses
         for m in learning:
             # the behaviour density in the ratios (Eq. 4): an episodic mixture (Alg. 2) acts with the module it
-            # chose at x_0 for the whole episode, so the density of the window's actions, given that choice, is
-            # pi_selected, not the per-step mixture; CLIS's truncated ratio is pi_i / pi_selected (docs/losses.md)
-            if m.data == "sequences" and (mode == "episodic" or m.loss.weighting.endswith("truncated")):
+            # chose at x_0 for the whole episode (a held one, for hold_steps), so the density of the window's
+            # actions, given those choices, is pi_selected, not the per-step mixture; CLIS's truncated ratio is
+            # pi_i / pi_selected (docs/losses.md)
+            held = mode == "episodic" or hold_steps > 1
+            if m.data == "sequences" and (held or m.loss.weighting.endswith("truncated")):
                 m.loss.set_keys(behaviour_log_prob="selected_log_prob")
         return cls(learning, mixture, seq_len, compile, bc_states, arbiter)
 

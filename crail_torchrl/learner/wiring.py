@@ -13,7 +13,7 @@ __all__ = ["make_mixture"]
 
 def make_mixture(
     losses: Mapping[str, LossModule] | Sequence[LossModule], *, beta: float = 1.0, mode: str = "stepwise",
-    arbiter: ArbiterLoss | None = None,
+    arbiter: ArbiterLoss | None = None, hold_steps: int = 1,
 ) -> MixtureActor:
     """The mixture pi_bar of the losses' policies.
 
@@ -33,6 +33,8 @@ def make_mixture(
     Keyword Args:
         beta (float): the inverse temperature of Eq. 2, >= 0. Defaults to 1.
         mode (str): ``"stepwise"`` (Alg. 1) or ``"episodic"`` (Alg. 2).
+        hold_steps (int): stepwise only: a selected loss's actor acts for this many steps before the
+            next selection. Defaults to 1 (every step, Alg. 1).
         arbiter (ArbiterLoss, optional): the source of Eq. 2's values (``mixing_source="arbiter"``):
             one critic scoring every loss's actor, built over the same actors in the same order
             and trained by you beside the losses (with a ``SoftUpdate``). ``None``: each loss's
@@ -75,5 +77,6 @@ def make_mixture(
                          f"losses {names}, in that order; build it with [loss.actor_network for loss in losses].")
     mixture = MixtureActor(
         actors, [loss.state_value_network() for loss in losses], beta=beta, mode=mode, names=names, scorer=arbiter,
+        hold_steps=hold_steps,
     )
     return mixture

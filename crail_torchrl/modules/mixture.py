@@ -57,6 +57,12 @@ class MixtureActor(TensorDictModuleBase):
       starts (``"is_init"``) and keeps that component for the whole episode,
       across collector batches: the choice is carried in the tensordict
       under ``component_key``; add :meth:`make_tensordict_primer` to the env.
+      ``"stepwise"`` with ``hold_steps=k > 1`` (our addition, for stateful
+      controllers such as a CPG, whose gait does not survive being
+      interleaved with another policy's actions) reselects from
+      ``alpha(.|x_t)`` where an episode starts and then every ``k`` steps,
+      keeping the component in between; the steps held are carried under
+      ``held_steps_key``. The greedy policy follows the same rule.
     - **Writes** ``"action"``; ``"action_log_prob"`` = log pi_bar(u|x) =
       ``logsumexp_i(log alpha_i + log pi_i(u|x))`` (Eq. 1, in log space);
       ``weights_key`` (alpha, ``[*batch, M]``); ``values_key`` (the
@@ -90,6 +96,10 @@ class MixtureActor(TensorDictModuleBase):
         component_key (str): defaults to ``"mixture_component"``.
         weights_key (str): defaults to ``"mixture_weights"``.
         values_key (str): defaults to ``"mixture_values"``.
+        hold_steps (int): in ``"stepwise"`` mode, the number of steps a selected component keeps
+            acting before the next selection (1: every step, Alg. 1). Defaults to 1.
+        held_steps_key (str): with ``hold_steps > 1``, how many steps the current component has
+            acted. Defaults to ``"mixture_held_steps"``.
         scorer (optional): the source of Eq. 2's values instead of ``values``: an object with
             ``mixing_values(td, locs, scales) -> [*batch, M]`` (from the components' pre-tanh
             ``(loc, scale)``, ``[M, *batch, d]``) and a ``beta`` that follows this mixture's.
@@ -123,6 +133,8 @@ class MixtureActor(TensorDictModuleBase):
         weights_key: str = "mixture_weights",
         values_key: str = "mixture_values",
         scorer: Any = None,
+        hold_steps: int = 1,
+        held_steps_key: str = "mixture_held_steps",
     ):
         super().__init__()
         actors, values = list(actors), list(values)
@@ -132,6 +144,11 @@ class MixtureActor(TensorDictModuleBase):
             raise ValueError(f"got {len(actors)} actors but {len(values)} value modules; each component needs both.")
         if mode not in MODES:
             raise ValueError(f"Unknown mode {mode!r}; valid modes: {list(MODES)}.")
+        if isinstance(hold_steps, bool) or not isinstance(hold_steps, int) or hold_steps < 1:
+            raise ValueError(f"hold_steps must be an integer >= 1 (1: reselect at every step), got {hold_steps!r}.")
+        if mode == "episodic" and hold_steps != 1:
+            raise ValueError(f"hold_steps={hold_steps} applies to mode='stepwise'; mode='episodic' holds its choice for "
+                             f"the whole episode (Alg. 2): use one or the other.")
         names = list(names) if names is not None else [f"module_{i}" for i in range(len(actors))]
         if len(names) != len(actors) or len(set(names)) != len(names):
             raise ValueError(f"names must be {len(actors)} distinct strings, got {names}.")
@@ -156,6 +173,8 @@ class MixtureActor(TensorDictModuleBase):
         self.component_key = component_key
         self.weights_key = weights_key
         self.values_key = values_key
+        self.hold_steps = hold_steps
+        self.held_steps_key = held_steps_key
         # the scorer is trained by its owner (the learner): a reference, not a submodule (compat.py)
         set_unregistered(self, "_scorer", scorer)
         if scorer is not None:
@@ -163,13 +182,20 @@ class MixtureActor(TensorDictModuleBase):
         in_keys = []
         for m in actors + values:
             in_keys += [k for k in m.in_keys if k not in in_keys]
-        if mode == "episodic":
-            in_keys += [k for k in ("is_init", component_key) if k not in in_keys]
+        in_keys += [k for k in self._carried_keys() if k not in in_keys]
         self.in_keys = in_keys
         self.register_buffer("value_offsets", torch.zeros(len(actors)))  # b_i, subtracted from V_i in Eq. 2
         state_keys = [k for a in actors for k in getattr(a, "state_out_keys", [])]
         self.out_keys = ["action", "action_log_prob", "selected_log_prob", weights_key, values_key, component_key,
-                         *state_keys]
+                         *([held_steps_key] if hold_steps > 1 else []), *state_keys]
+
+    def _carried_keys(self) -> list[str]:
+        """What the selection rule reads back from the previous step."""
+        if self.mode == "episodic":
+            return ["is_init", self.component_key]
+        if self.hold_steps > 1:
+            return ["is_init", self.component_key, self.held_steps_key]
+        return []
 
     @property
     def num_components(self) -> int:
@@ -192,16 +218,18 @@ class MixtureActor(TensorDictModuleBase):
         return self._scorer
 
     def as_stepwise(self) -> "MixtureActor":
-        """The same mixture (shared components and beta) in stepwise mode.
+        """The same mixture (shared components and beta) in stepwise mode, reselecting at every step.
 
         This is the BC target pi_bar(.|x) for the losses: sampling it at a
-        replay state must not reuse the component an episodic rollout stored.
+        replay state must not reuse the component an episodic or held rollout stored.
         """
-        if self.mode == "stepwise":
+        if self.mode == "stepwise" and self.hold_steps == 1:
             return self
+        carried = set(self._carried_keys()) - {"is_init"}
         view = copy.copy(self)
-        view.mode = "stepwise"
-        view.in_keys = [k for k in self.in_keys if k != self.component_key]
+        view.mode, view.hold_steps = "stepwise", 1
+        view.in_keys = [k for k in self.in_keys if k not in carried]
+        view.out_keys = [k for k in self.out_keys if k != self.held_steps_key]
         return view
 
     @torch.no_grad()
@@ -290,6 +318,8 @@ class MixtureActor(TensorDictModuleBase):
             choice = log_alpha.argmax(-1)
         if self.mode == "episodic":
             choice = self._keep_episode_choice(tensordict, choice)
+        elif self.hold_steps > 1:
+            choice = self._keep_held_choice(tensordict, choice)
         index = choice.unsqueeze(0).unsqueeze(-1).expand(1, *locs.shape[1:])
         loc, scale = locs.gather(0, index).squeeze(0), scales.gather(0, index).squeeze(0)
         action = squashed_normal_sample(loc, scale) if explore else torch.tanh(loc)
@@ -306,26 +336,42 @@ class MixtureActor(TensorDictModuleBase):
         tensordict.set(self.component_key, choice)
         return tensordict
 
-    def _keep_episode_choice(self, tensordict: TensorDictBase, fresh: torch.Tensor) -> torch.Tensor:
+    def _previous_choice(self, tensordict: TensorDictBase, fresh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(starts, previous)``: where a choice must be made afresh (an episode starts, or nothing is carried),
+        and the component carried from the previous step (``fresh`` where none is)."""
+        rule = "episodic mode" if self.mode == "episodic" else f"hold_steps={self.hold_steps}"
         is_init = tensordict.get("is_init", None)
         if is_init is None:
-            raise KeyError("episodic mode needs 'is_init' in the tensordict: add torchrl's InitTracker to the env.")
+            raise KeyError(f"{rule} needs 'is_init' in the tensordict: add torchrl's InitTracker to the env.")
         is_init = is_init.reshape(fresh.shape)
         previous = tensordict.get(self.component_key, None)
         if previous is None:
             if not is_init.all():
                 raise KeyError(
-                    f"episodic mode carries the chosen component under {self.component_key!r}, which is missing "
+                    f"{rule} carries the chosen component under {self.component_key!r}, which is missing "
                     f"from a step that does not start an episode: add mixture.make_tensordict_primer() to the env."
                 )
-            return fresh
+            return is_init, fresh
         previous = previous.reshape(fresh.shape).to(fresh.dtype)
-        return torch.where(is_init | (previous < 0), fresh, previous)
+        return is_init | (previous < 0), previous
+
+    def _keep_episode_choice(self, tensordict: TensorDictBase, fresh: torch.Tensor) -> torch.Tensor:
+        starts, previous = self._previous_choice(tensordict, fresh)  # Alg. 2: one choice per episode
+        return torch.where(starts, fresh, previous)
+
+    def _keep_held_choice(self, tensordict: TensorDictBase, fresh: torch.Tensor) -> torch.Tensor:
+        starts, previous = self._previous_choice(tensordict, fresh)
+        held = tensordict.get(self.held_steps_key, None)
+        held = torch.zeros_like(fresh) if held is None else held.reshape(fresh.shape).to(fresh.dtype)
+        reselect = starts | (held >= self.hold_steps)  # a new choice every hold_steps steps, and at each episode start
+        tensordict.set(self.held_steps_key, torch.where(reselect, torch.ones_like(held), held + 1))
+        return torch.where(reselect, fresh, previous)
 
     def make_tensordict_primer(self) -> TensorDictPrimer | None:
         """The env transforms that carry the mixture's state across steps, or ``None``.
 
-        In episodic mode: the chosen component (reset to -1). For stateful
+        In episodic mode, or with ``hold_steps > 1``: the chosen component (reset
+        to -1), and the steps it has been held (reset to 0). For stateful
         components (the CPG): their own primers. torchrl's
         ``get_primers_from_module`` finds this method, so a ``Collector``
         with ``auto_register_policy_transforms=True`` adds them itself.
@@ -336,9 +382,12 @@ class MixtureActor(TensorDictModuleBase):
         from torchrl.envs.transforms import Compose
 
         primers = []
-        if self.mode == "episodic":
+        if self.mode == "episodic" or self.hold_steps > 1:
             spec = Composite({self.component_key: Unbounded(shape=(), dtype=torch.long)})
             primers.append(TensorDictPrimer(spec, default_value=-1))
+        if self.hold_steps > 1:
+            spec = Composite({self.held_steps_key: Unbounded(shape=(), dtype=torch.long)})
+            primers.append(TensorDictPrimer(spec, default_value=0))
         for actor in self.actors:
             for sub in actor.modules():
                 if hasattr(sub, "make_tensordict_primer"):

@@ -202,6 +202,7 @@ SCHEMA: dict[str, Check] = {
     "experiment.value_loss": choice(VALUE_LOSSES, "value losses"),
     "experiment.mass_change_fraction": number(0.0, strict=True, below=1.0, closed=True),
     "agent.beta": number(),
+    "agent.hold_steps": positive_int(),
     "agent.bc_coef": number(),
     "agent.bc_states": nullable(positive_int(), "every state", "a positive integer"),
     "agent.gamma": number(0.0, below=1.0, closed=True),
@@ -298,6 +299,10 @@ def validate(cfg: DictConfig) -> None:
     """Fails at start-up, with the bad value and the valid choices, before anything is written."""
     resolve_task(cfg.env.task, cfg.env.backend)
     check_schema(cfg)
+    if cfg.experiment.mode == "episodic" and cfg.agent.hold_steps != 1:
+        raise ValueError(f"agent.hold_steps={cfg.agent.hold_steps} applies to experiment.mode=stepwise; the "
+                         f"{cfg.experiment.name} experiment is episodic (one module per episode, Alg. 2): set "
+                         "agent.hold_steps=1 or experiment.mode=stepwise.")
     device = check_device(cfg.device)
     num_envs, workers = cfg.collector.get("num_envs", 1), cfg.collector.get("workers", 1)
     if workers > 1 and num_envs > 1:

@@ -61,7 +61,7 @@ def make_crail(cfg: DictConfig, env: Any) -> CRAIL:
     return CRAIL.build(
         list(exp.modules), env.observation_spec["observation"].shape[-1], env.full_action_spec["action"],
         fixed=make_fixed_controllers(cfg, env),
-        beta=agent.beta, bc_coef=exp.bc_coef, mode=exp.mode, gamma=agent.gamma, tau=agent.tau,
+        beta=agent.beta, bc_coef=exp.bc_coef, mode=exp.mode, hold_steps=agent.hold_steps, gamma=agent.gamma, tau=agent.tau,
         seq_len=agent.seq_len, exploration_scale=agent.exploration_scale,
         lr={str(key).replace("_", "-"): value for key, value in agent.lr.items()},
         sac_kwargs={"num_qvalue_nets": agent.num_qvalue_nets}, mixing_value=agent.mixing_value,

@@ -17,6 +17,8 @@ env:
 
 agent:
   beta: 0.05                 # inverse temperature of the mixing weights (Eq. 2)
+  hold_steps: 1              # stepwise experiments: a selected module acts this many steps before the next
+                             # selection (1: every step, Alg. 1; more keeps a stateful controller's gait whole)
   bc_coef: 0.1               # eta, weight of the behaviour-cloning KL (Eq. 6, 17); 0 = CLIS
   bc_states: null            # estimate the BC KL at most at this many states of each batch (null: every
                              # state, the paper's; 256 cuts the mixture's sample of a 1,200-step sequence batch)

@@ -1,0 +1,72 @@
+"""The cpg_sac experiment: the shipped CPG beside the modern SAC module, held selection, on both backends."""
+import json
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from torchrl.collectors import Collector
+
+import crail_torchrl.recipe as recipe
+from crail_torchrl.envs import make_env
+from crail_torchrl.learner import CRAIL
+from crail_torchrl.modules.cpg_params import halfcheetah_cpg
+
+TINY = [
+    "collector.total_frames=40", "collector.frames_per_batch=20", "collector.updates_per_frame=0.1",
+    "buffer.batch_size=16", "agent.seq_len=10", "agent.num_sequences=2", "eval.every_frames=20", "eval.episodes=1",
+    "eval.max_episode_steps=10", "checkpoint.every_frames=20", "buffer.capacity=1000", "logger.progress=false",
+]
+
+
+@pytest.mark.parametrize("backend", ["gymnasium", "dm_control"])
+def test_cpg_sac_runs_with_the_arbiter_and_held_selection(tmp_path, backend):
+    with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[
+            f"run_dir={tmp_path}", *TINY, "experiment=cpg_sac", f"env.backend={backend}", "env.task=halfcheetah",
+            "agent.mixing_source=arbiter", "agent.hold_steps=5"])
+    result = recipe.run(cfg)
+    assert json.loads((tmp_path / "run.json").read_text())["modules"] == ["sac2_nn256", "cpg"]
+    assert result["frames"] == 40
+    assert set(result["eval"]) == {"sac2_nn256", "cpg", "mixture", "mixture_stochastic"}  # the prior is scored alone
+
+
+def test_held_selection_with_an_episodic_experiment_is_refused(tmp_path):
+    with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[f"run_dir={tmp_path / 'run'}", *TINY, "experiment=cpg", "agent.hold_steps=5"])
+    with pytest.raises(ValueError, match="agent.hold_steps=5 applies to experiment.mode=stepwise; the cpg experiment is episodic"):
+        recipe.run(cfg)
+    assert not (tmp_path / "run").exists()
+
+
+def squashed_normal_log_prob_by_hand(loc, scale, u):
+    """log of the density of u = tanh(z), z ~ N(loc, scale^2 I): Normal log-density at atanh(u) less log|du/dz|."""
+    z = torch.atanh(u.double().clamp(-1 + 1e-6, 1 - 1e-6))
+    loc = loc.double()
+    scale = torch.as_tensor(scale, dtype=torch.float64).expand_as(loc)
+    normal = -0.5 * ((z - loc.double()) / scale.double()) ** 2 - scale.double().log() - 0.5 * torch.log(torch.tensor(2 * torch.pi))
+    return (normal - torch.log1p(-u.double() ** 2)).sum(-1)
+
+
+def test_stored_densities_of_the_priors_actions_are_the_mixtures_at_those_states():
+    torch.manual_seed(0)
+    env = make_env("HalfCheetah-v5", seed=0, max_episode_steps=30)
+    crail = CRAIL.build(["sac2-nn256"], env.observation_spec["observation"].shape[-1], env.full_action_spec["action"],
+                        fixed={"cpg": halfcheetah_cpg(exploration_scale=0.1)}, beta=0.5, mixing_source="arbiter",
+                        hold_steps=5)
+    mixture = crail.mixture
+    env.append_transform(mixture.make_tensordict_primer())
+    collector = Collector(env, mixture, frames_per_batch=30, total_frames=60)
+    data = torch.cat([b.clone() for b in collector])
+    collector.shutdown()
+    prior = mixture.names.index("cpg")
+    acted = data["mixture_component"] == prior
+    assert 0 < acted.sum() < 60  # both modules acted
+    steps = data[acted]
+    # Eq. 2: alpha = softmax(beta * V(x)) with V the arbiter's scores; Eq. 1: pi_bar = sum_i alpha_i pi_i
+    alpha = torch.softmax(0.5 * mixture.mixing_values(steps).double(), -1)
+    densities = torch.stack([squashed_normal_log_prob_by_hand(*actor.dist_params(steps), steps["action"])
+                             for actor in mixture.actors], -1).exp()
+    by_hand = (alpha * densities).sum(-1).log()
+    torch.testing.assert_close(steps["action_log_prob"].double(), by_hand, rtol=1e-4, atol=1e-4)
+    # the prior's own density at its action is the one the stored choice acted with
+    torch.testing.assert_close(steps["selected_log_prob"].double(), densities[:, prior].log(), rtol=1e-4, atol=1e-4)
