@@ -67,24 +67,27 @@ def run_ours(args) -> list[tuple[int, float]]:
     return [(int(float(s)), float(r)) for s, r in rows if int(float(s)) > 0 and int(float(s)) % 10000 == 0]
 
 
-def run_stock(args) -> list[tuple[int, float]]:
-    from omegaconf import OmegaConf
-    from torchrl.envs.utils import ExplorationType
+def stock_sac(rl_repo: str | None, seed: int, frames: int, on_eval) -> None:
+    """torchrl's ``sota-implementations/sac`` (its factories and the loop of its ``sac.py``) on HalfCheetah-v5.
 
-    recipe = Path(args.rl_repo) / "sota-implementations" / "sac"
-    if not (recipe / "utils.py").exists():
+    Every 10k frames it calls ``on_eval(frames, seconds, actor)``: ``seconds`` is the time spent
+    collecting and updating so far (evaluations excluded), ``actor`` the recipe's policy module."""
+    from omegaconf import OmegaConf
+
+    recipe = Path(rl_repo or "") / "sota-implementations" / "sac"
+    if rl_repo is None or not (recipe / "utils.py").exists():
         sys.exit(f"no torchrl SAC recipe under {recipe}: pass --rl-repo, a checkout of pytorch/rl")
     sys.path.insert(0, str(recipe))
     import utils as stock  # torchrl's sota-implementations/sac/utils.py
 
     cfg = OmegaConf.load(recipe / "config.yaml")
     for key, value in {
-        "env.name": TASK, "env.seed": args.seed, "collector.init_random_frames": 10000,
-        "collector.total_frames": args.frames, "collector.env_per_collector": 1, "collector.device": "cpu",
+        "env.name": TASK, "env.seed": seed, "collector.init_random_frames": 10000,
+        "collector.total_frames": frames, "collector.env_per_collector": 1, "collector.device": "cpu",
         "network.device": "cpu", "logger.backend": None, "logger.video": False,
     }.items():
         OmegaConf.update(cfg, key, value)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(seed)
     train_env, eval_env_stock = stock.make_environment(cfg)
     model, exploration_policy = stock.make_sac_agent(cfg, train_env, eval_env_stock, torch.device("cpu"))
     loss_module, target_net_updater = stock.make_loss_module(cfg, model)
@@ -92,19 +95,14 @@ def run_stock(args) -> list[tuple[int, float]]:
     replay_buffer = stock.make_replay_buffer(batch_size=cfg.optim.batch_size, prb=0, buffer_size=cfg.replay_buffer.size,
                                              scratch_dir=None, device=torch.device("cpu"))
     optimizers = stock.make_sac_optimizer(cfg, loss_module)
-
-    from crail_torchrl.recipe.evaluation import evaluate
-    from crail_torchrl.envs import make_env
-
-    eval_env = make_env(TASK, seed=args.seed + 1000, max_episode_steps=1000)
-    rows, frames = [], 0
+    done, seconds = 0, 0.0
     num_updates = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
     t0 = time.perf_counter()
     for batch in collector:  # the loop of torchrl's sac.py
         collector.update_policy_weights_()
         replay_buffer.extend(batch.reshape(-1))
-        frames += batch.numel()
-        if frames >= cfg.collector.init_random_frames:
+        done += batch.numel()
+        if done >= cfg.collector.init_random_frames:
             for _ in range(num_updates):
                 loss_td = loss_module(replay_buffer.sample())
                 (loss_td["loss_actor"] + loss_td["loss_qvalue"] + loss_td["loss_alpha"]).sum().backward()
@@ -112,11 +110,28 @@ def run_stock(args) -> list[tuple[int, float]]:
                     opt.step()
                     opt.zero_grad(set_to_none=True)
                 target_net_updater.step()
-        if frames % 10000 < cfg.collector.frames_per_batch:
-            ret = evaluate(model[0], eval_env, args.episodes, 1000, ExplorationType.DETERMINISTIC)
-            rows.append((frames, ret))
-            print(f"stock s{args.seed} {frames} frames: {ret:.1f} ({frames / (time.perf_counter() - t0):.0f} fps)", flush=True)
+        if done % 10000 < cfg.collector.frames_per_batch:
+            seconds += time.perf_counter() - t0
+            on_eval(done, seconds, model[0])
+            t0 = time.perf_counter()
     collector.shutdown()
+
+
+def run_stock(args) -> list[tuple[int, float]]:
+    from torchrl.envs.utils import ExplorationType
+
+    from crail_torchrl.envs import make_env
+    from crail_torchrl.recipe.evaluation import evaluate
+
+    eval_env = make_env(TASK, seed=args.seed + 1000, max_episode_steps=1000)
+    rows = []
+
+    def on_eval(frames, seconds, actor):
+        ret = evaluate(actor, eval_env, args.episodes, 1000, ExplorationType.DETERMINISTIC)
+        rows.append((frames, ret))
+        print(f"stock s{args.seed} {frames} frames: {ret:.1f} ({frames / seconds:.0f} fps)", flush=True)
+
+    stock_sac(args.rl_repo, args.seed, args.frames, on_eval)
     return rows
 
 

@@ -24,7 +24,7 @@ from crail_torchrl.recipe.logs import (
 )
 
 __all__ = [
-    "EvalVideos", "eval_rollouts", "eval_seeds", "evaluate", "evaluate_all", "evaluate_baselines", "final_weights",
+    "EvalVideos", "episode_seeds", "eval_rollouts", "eval_seeds", "evaluate", "evaluate_all", "evaluate_baselines", "final_weights",
     "log_evaluation", "make_eval_videos", "mean_return", "run_baselines", "value_calibration",
 ]
 
@@ -65,7 +65,13 @@ def eval_seeds(cfg: DictConfig, episodes: int) -> list[int] | None:
     evaluation then starts its episode i from the same state), else ``None`` (the env's own sequence)."""
     if not cfg.eval.get("same_initial_states", False):
         return None
-    return [10_000 * (cfg.seed + 1) + 7 * k for k in range(episodes)]
+    return episode_seeds(cfg.seed, episodes)
+
+
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """The evaluation env's seed for episode k of a run of ``seed``: the initial states that every policy of
+    that run's evaluations starts from (and any outside policy scored like them, as ``bench/`` does)."""
+    return [10_000 * (seed + 1) + 7 * k for k in range(episodes)]
 
 
 # ----------------------------------------------------------------------------- the run's evaluation

@@ -248,9 +248,8 @@ class Training:
         for ret in data["next", "episode_reward"].reshape(-1)[done].tolist():
             log_scalar(EPISODE_RETURN, ret, step=step)
         now = time.perf_counter()  # collection, buffer and updates of this batch
-        if self.cfg.collector.get("max_seconds") is not None:
-            self.counters["seconds"] = self.counters.get("seconds", 0.0) + (now - self.t_last)
-            log_scalar(SECONDS, self.counters["seconds"], step=step)
+        self.counters["seconds"] = self.counters.get("seconds", 0.0) + (now - self.t_last)  # over all starts
+        log_scalar(SECONDS, self.counters["seconds"], step=step)
         self.fps, self.t_last = frames / (now - self.t_last), now
         log_scalar(FPS, self.fps, step=step)
 

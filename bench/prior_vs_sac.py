@@ -1,0 +1,309 @@
+"""A prior and a learner against the user's alternative: the cpg_sac mixture against torchrl's stock SAC.
+
+Every side is scored by one function (``crail_torchrl.recipe.evaluation.evaluate``) on one evaluation env
+(HalfCheetah-v5, seed ``seed + 1000``), every policy of a seed from the same initial states
+(``episode_seeds``): ``--episodes`` deterministic episodes every ``--every`` frames, and the same episodes
+with each policy's exploration (pi_bar for the mixture, the CPG with its noise, stock SAC's stochastic
+actor). The sides, HalfCheetah-v5, ``--frames`` frames (100k), batches of 1,000 frames, one update per frame:
+
+- ``mixture``: ``recipes/train.py experiment=cpg_sac`` (the shipped CPG beside the modern SAC module),
+  resumable, in ``runs/prior/<label>_s<seed>``; hydra overrides after ``--`` (for example
+  ``-- agent.mixing_source=arbiter agent.arbiter.scale=gap agent.beta=2.0 agent.hold_steps=50``). Its
+  run logs the mixture (greedy and pi_bar), the SAC module inside it and the CPG alone.
+- ``alone``: the same SAC module trained alone (``experiment=single``), 10k uniform random frames first.
+- ``stock``: torchrl's ``sota-implementations/sac`` (``bench/sac_parity.py``'s loop, 10k random frames
+  first); it does not resume. Writes ``docs/prior/stock_s<seed>.csv``.
+- ``report``: per curve, the mean over seeds at every evaluation, the AUC (mean of the evaluations from
+  ``--every`` frames to ``--frames``) of every seed with its mean and range, the first frame and training
+  seconds at which each seed's mean return reaches ``--reach``, the targets, and a figure with seed bands.
+
+    python bench/prior_vs_sac.py mixture --seed 0 -- agent.mixing_source=arbiter
+    python bench/prior_vs_sac.py alone --seed 0
+    python bench/prior_vs_sac.py stock --seed 0 --rl-repo PATH      # a checkout of pytorch/rl
+    python bench/prior_vs_sac.py report runs/prior/* --figure prior_vs_sac.png
+
+Training seconds are collection and updates on this machine (``train/seconds`` of a run; the stock loop
+timed the same way), evaluations excluded. ``--export docs/prior`` copies each run's summary
+(``export_summary``) for the docs.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import statistics
+import sys
+import warnings
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+RUNS = ROOT / "runs" / "prior"
+DOCS = ROOT / "docs" / "prior"
+TASK = "HalfCheetah-v5"
+MODULE = "sac2_nn256"
+# curve label -> (run kind, the run's eval folder, the file)
+CURVES = {
+    "mixture (greedy)": ("mixture", "mixture", "return.csv"),
+    "pi_bar (Eq. 1)": ("mixture", "mixture_stochastic", "return.csv"),
+    "SAC inside the mixture": ("mixture", MODULE, "return.csv"),
+    "CPG alone": ("mixture", "cpg", "return.csv"),
+    "CPG alone, with its noise": ("mixture", "cpg", "return_stochastic.csv"),
+    "SAC alone": ("alone", MODULE, "return.csv"),
+}
+
+
+def protocol(args) -> list[str]:
+    return [f"env.task={TASK}", f"seed={args.seed}", f"collector.total_frames={args.frames}",
+            "collector.frames_per_batch=1000", "collector.updates_per_frame=1", f"eval.every_frames={args.every}",
+            f"eval.episodes={args.episodes}", "eval.same_initial_states=true", "eval.stochastic_modules=true",
+            f"checkpoint.every_frames={args.every}", f"threads={args.threads}", "logger.progress=false"]
+
+
+def run_recipe(overrides: list[str]) -> None:
+    from hydra import compose, initialize_config_dir
+
+    from crail_torchrl.recipe import CONFIG_DIR, run
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    run(cfg)
+
+
+def run_dir(args, kind: str) -> Path:
+    label = args.label or ("cpg_sac" if kind == "mixture" else f"single_{MODULE}")
+    return Path(args.runs) / f"{label}_s{args.seed}"
+
+
+def run_mixture(args) -> None:
+    run_recipe(["experiment=cpg_sac", f"run_dir={run_dir(args, 'mixture')}", *protocol(args), *args.overrides])
+
+
+def run_alone(args) -> None:
+    run_recipe(["experiment=single", "experiment.module=sac2-nn256", "collector.init_random_frames=10000",
+                f"run_dir={run_dir(args, 'alone')}", *protocol(args), *args.overrides])
+
+
+def run_stock(args) -> Path:
+    from torchrl.envs.utils import ExplorationType
+
+    from crail_torchrl.envs import make_env
+    from crail_torchrl.recipe.evaluation import episode_seeds, evaluate
+    from sac_parity import stock_sac
+
+    eval_env = make_env(TASK, seed=args.seed + 1000, max_episode_steps=1000)  # the recipe's evaluation env
+    seeds = episode_seeds(args.seed, args.episodes)
+    rows = []
+
+    def on_eval(frames, seconds, actor):
+        greedy = evaluate(actor, eval_env, args.episodes, 1000, ExplorationType.DETERMINISTIC, seeds=seeds)
+        stochastic = evaluate(actor, eval_env, args.episodes, 1000, ExplorationType.RANDOM, seeds=seeds)
+        rows.append((frames, greedy, stochastic, seconds))
+        print(f"stock s{args.seed} {frames} frames: {greedy:.1f} (stochastic {stochastic:.1f}), {seconds:.0f} s",
+              flush=True)
+
+    stock_sac(args.rl_repo, args.seed, args.frames, on_eval)
+    path = Path(args.stock_dir) / f"stock_s{args.seed}.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["frames", "return", "return_stochastic", "seconds"])
+        writer.writerows(rows)
+    return path
+
+
+# ----------------------------------------------------------------------------- report
+def read_scalar(path: Path) -> dict[int, float]:
+    if not path.is_file():
+        return {}
+    with path.open(newline="") as f:
+        return {int(float(step)): float(value) for step, value in csv.reader(f) if step}
+
+
+def seed_of(folder: Path) -> tuple[str, int]:
+    match = re.fullmatch(r"(.*)_s(\d+)", folder.name)
+    if match is None:
+        raise SystemExit(f"{folder}: a run folder's name must end in _s<seed>, got {folder.name!r}.")
+    return match.group(1), int(match.group(2))
+
+
+def collect(folders: list[Path], stock_dir: Path) -> dict[str, dict[int, tuple[dict[int, float], dict[int, float]]]]:
+    """curve -> seed -> ({frame: mean return}, {frame: training seconds})."""
+    curves: dict[str, dict] = {}
+    for folder in folders:
+        if not (folder / "run.json").is_file():
+            continue
+        label, seed = seed_of(folder)
+        kind = "alone" if label.startswith("single_") else "mixture"
+        seconds = read_scalar(folder / "logs" / "scalars" / "train" / "seconds.csv")
+        for curve, (want, policy, name) in CURVES.items():
+            values = read_scalar(folder / "logs" / "scalars" / "eval" / policy / name)
+            if want == kind and values:
+                key = curve if kind == "alone" else f"{curve} [{label}]"
+                curves.setdefault(key, {})[seed] = (values, seconds)
+    for path in sorted(stock_dir.glob("stock_s*.csv")):
+        seed = int(path.stem.rsplit("_s", 1)[1])
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        for curve, column in (("stock SAC", "return"), ("stock SAC, stochastic", "return_stochastic")):
+            curves.setdefault(curve, {})[seed] = ({int(r["frames"]): float(r[column]) for r in rows},
+                                                 {int(r["frames"]): float(r["seconds"]) for r in rows})
+    return curves
+
+
+def auc(values: dict[int, float], every: int, frames: int) -> float | None:
+    """The mean of the evaluations at every, 2 every, ..., frames; None if one is missing."""
+    points = range(every, frames + 1, every)
+    if any(f not in values for f in points):
+        return None
+    return statistics.mean(values[f] for f in points)
+
+
+def first_reach(values: dict[int, float], seconds: dict[int, float], level: float) -> tuple[int, float | None] | None:
+    """The first evaluation frame (after 0) whose mean return is >= level, and the training seconds then."""
+    for frame in sorted(f for f in values if f > 0):
+        if values[frame] >= level:
+            logged = [s for f, s in seconds.items() if f <= frame]
+            return frame, (seconds[max(f for f in seconds if f <= frame)] if logged else None)
+    return None
+
+
+def seed_mean(curve: dict[int, tuple[dict, dict]], frame: int) -> float | None:
+    values = [v[frame] for v, _ in curve.values() if frame in v]
+    return statistics.mean(values) if len(values) == len(curve) and values else None
+
+
+def report_rows(curves: dict, every: int, frames: int, reach: float) -> list[dict]:
+    rows = []
+    for name, seeds in curves.items():
+        aucs = {s: auc(v, every, frames) for s, (v, _) in sorted(seeds.items())}
+        done = [a for a in aucs.values() if a is not None]
+        rows.append({
+            "curve": name, "seeds": sorted(seeds), "auc": aucs,
+            "auc_mean": statistics.mean(done) if len(done) == len(aucs) else None,
+            "auc_range": (min(done), max(done)) if done else None,
+            "at_end": seed_mean(seeds, frames),
+            "reach": {s: first_reach(v, t, reach) for s, (v, t) in sorted(seeds.items())},
+            "means": {f: seed_mean(seeds, f) for f in range(every, frames + 1, every)},
+        })
+    return rows
+
+
+def fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:,.0f}"
+
+
+def targets(rows: dict[str, dict], label: str, every: int, frames: int) -> list[str]:
+    """The comparison's targets for the mixture runs of one label."""
+    out = []
+    greedy, cpg, stock = rows.get(f"mixture (greedy) [{label}]"), rows.get(f"CPG alone [{label}]"), rows.get("stock SAC")
+    if greedy and cpg:
+        ratios = {f: (greedy["means"][f], cpg["means"][f]) for f in greedy["means"]}
+        worst = min(((g / c if c else float("inf")), f) for f, (g, c) in ratios.items() if g is not None and c)
+        out.append(f"greedy mixture / CPG alone, seed means from {every:,} frames on: lowest {worst[0]:.2f} "
+                   f"(at {worst[1]:,}); target >= 0.9")
+    if greedy and stock and greedy["at_end"] is not None and stock["at_end"] is not None:
+        out.append(f"at {frames:,} frames: greedy mixture {fmt(greedy['at_end'])}, stock SAC {fmt(stock['at_end'])}; "
+                   f"target: at least stock's")
+    if greedy and stock and greedy["auc_mean"] and stock["auc_mean"]:
+        out.append(f"AUC greedy mixture / stock SAC: {greedy['auc_mean'] / stock['auc_mean']:.2f}; target >= 1.35 "
+                   f"(stretch 1.5)")
+    inside, alone = rows.get(f"SAC inside the mixture [{label}]"), rows.get("SAC alone")
+    if inside and alone and inside["auc_mean"] is not None and alone["auc_mean"] is not None:
+        out.append(f"AUC SAC inside the mixture {fmt(inside['auc_mean'])} against SAC alone {fmt(alone['auc_mean'])}; "
+                   f"target: higher")
+    return [f"{label}: {line}" for line in out]
+
+
+def report(args) -> list[dict]:
+    folders = [Path(p) for p in args.runs_to_report] or sorted(Path(args.runs).glob("*_s*"))
+    curves = collect(folders, Path(args.stock_dir))
+    if not curves:
+        raise SystemExit(f"no runs under {[str(f) for f in folders]} and no stock_s*.csv under {args.stock_dir}.")
+    rows = report_rows(curves, args.every, args.frames, args.reach)
+    print(f"AUC: the mean of the evaluations from {args.every:,} to {args.frames:,} frames "
+          f"({args.episodes} episodes each); range over seeds; 'reach': first frame (training seconds) at >= {args.reach:,.0f}")
+    print("| curve | seeds | AUC by seed | AUC mean (range) | at end | reach by seed |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        by_seed = ", ".join(f"s{s} {fmt(a)}" for s, a in r["auc"].items())
+        span = "" if r["auc_range"] is None else f" ({fmt(r['auc_range'][0])} to {fmt(r['auc_range'][1])})"
+        reach = ", ".join(f"s{s} " + ("not reached" if v is None else f"{v[0]:,} ({fmt(v[1])} s)")
+                          for s, v in r["reach"].items())
+        print(f"| {r['curve']} | {len(r['seeds'])} | {by_seed} | {fmt(r['auc_mean'])}{span} | {fmt(r['at_end'])} | {reach} |")
+    labels = sorted({r["curve"].rsplit(" [", 1)[1][:-1] for r in rows if r["curve"].endswith("]")})
+    for label in labels:
+        for line in targets({r["curve"]: r for r in rows}, label, args.every, args.frames):
+            print(line)
+    if args.figure:
+        figure(curves, args.figure)
+    return rows
+
+
+def figure(curves: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for name, seeds in curves.items():
+        frames = sorted(set.intersection(*(set(v) for v, _ in seeds.values())))
+        if not frames:
+            continue
+        table = torch.tensor([[v[f] for f in frames] for v, _ in seeds.values()])
+        line, = ax.plot(frames, table.mean(0), label=f"{name} ({len(seeds)} seeds)")
+        ax.fill_between(frames, table.min(0).values, table.max(0).values, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("frames (env steps)")
+    ax.set_ylabel("mean return")
+    ax.set_title(f"{TASK}: mean over seeds, band min to max")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    overrides = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[:argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("side", choices=["mixture", "alone", "stock", "report"])
+    parser.add_argument("runs_to_report", nargs="*", help="report: run folders (default: every one under --runs)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frames", type=int, default=100_000)
+    parser.add_argument("--every", type=int, default=10_000, help="frames between evaluations")
+    parser.add_argument("--episodes", type=int, default=5, help="episodes per evaluation")
+    parser.add_argument("--label", default=None, help="run folder name before _s<seed> (default: cpg_sac, single_sac2_nn256)")
+    parser.add_argument("--runs", default=str(RUNS), help="where the runs live")
+    parser.add_argument("--stock-dir", default=str(DOCS), help="where stock_s<seed>.csv are written and read")
+    parser.add_argument("--rl-repo", default=None, help="stock: a checkout of pytorch/rl")
+    parser.add_argument("--reach", type=float, default=4000.0, help="report: the return to reach")
+    parser.add_argument("--figure", default=None, help="report: write the figure here")
+    parser.add_argument("--export", default=None, help="mixture, alone: copy the finished run's summary into this folder")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    args.overrides = overrides
+    if args.side == "report":
+        report(args)
+        return
+    if args.runs_to_report:
+        parser.error(f"run folders are read by report only, got {args.runs_to_report}")
+    torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    if args.side == "stock":
+        print(f"wrote {run_stock(args)}")
+        return
+    (run_mixture if args.side == "mixture" else run_alone)(args)
+    if args.export:
+        from crail_torchrl.recipe.run_dir import export_summary
+
+        folder = run_dir(args, args.side)
+        written = export_summary(folder, Path(args.export) / folder.name)
+        print(f"copied {len(written)} files of {folder} to {Path(args.export) / folder.name}")
+
+
+if __name__ == "__main__":
+    main()

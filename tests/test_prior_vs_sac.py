@@ -1,0 +1,64 @@
+"""bench/prior_vs_sac.py: the mixture and the module alone run through the recipe at a tiny budget, the report
+checked against the definitions computed from the run folders' own CSVs, the stock side's CSV written by hand."""
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "bench" / "prior_vs_sac.py"
+TINY = ["--frames", "40", "--every", "20", "--episodes", "2"]
+RECIPE_TINY = ["collector.frames_per_batch=20", "eval.max_episode_steps=10", "buffer.batch_size=16",
+               "agent.seq_len=10", "agent.num_sequences=2", "buffer.capacity=1000"]
+
+
+def run(*args):
+    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, check=True,
+                          env={"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}).stdout
+
+
+def curve(path: Path) -> dict[int, float]:
+    return {int(float(s)): float(v) for s, v in csv.reader(path.open())}
+
+
+@pytest.mark.xdist_group("prior_vs_sac")
+def test_report_of_real_tiny_runs_against_the_definitions(tmp_path):
+    runs, stock, docs = tmp_path / "runs", tmp_path / "stock", tmp_path / "docs"
+    run("mixture", *TINY, "--runs", str(runs), "--label", "cpg_sac_arbiter", "--export", str(docs), "--",
+        *RECIPE_TINY, "agent.mixing_source=arbiter", "agent.hold_steps=5")
+    run("alone", *TINY, "--runs", str(runs), "--", *RECIPE_TINY, "collector.init_random_frames=20")
+    stock.mkdir()
+    (stock / "stock_s0.csv").write_text("frames,return,return_stochastic,seconds\n20,1.0,0.5,3.0\n40,9.0,2.0,7.0\n")
+    # the exported summary holds the scalars, not the checkpoint
+    exported = docs / "cpg_sac_arbiter_s0"
+    assert (exported / "run.json").is_file() and not (exported / "checkpoint").exists()
+    assert (exported / "logs" / "scalars" / "train" / "seconds.csv").is_file()
+    assert not list(exported.rglob("fps.csv"))
+    out = run("report", *TINY, "--runs", str(runs), "--stock-dir", str(stock), "--reach", "5",
+              "--figure", str(tmp_path / "f.png"))
+    ev = runs / "cpg_sac_arbiter_s0" / "logs" / "scalars" / "eval"
+    greedy, cpg = curve(ev / "mixture" / "return.csv"), curve(ev / "cpg" / "return.csv")
+    alone = curve(runs / "single_sac2_nn256_s0" / "logs" / "scalars" / "eval" / "sac2_nn256" / "return.csv")
+    assert {20, 40} <= set(greedy)
+
+    def fmt(x):
+        return f"{x:,.0f}"
+
+    auc = (greedy[20] + greedy[40]) / 2
+    row = f"| mixture (greedy) [cpg_sac_arbiter] | 1 | s0 {fmt(auc)} | {fmt(auc)} ({fmt(auc)} to {fmt(auc)}) | {fmt(greedy[40])} |"
+    assert row in out, out
+    assert f"| SAC alone | 1 | s0 {fmt((alone[20] + alone[40]) / 2)} |" in out
+    assert "| stock SAC | 1 | s0 5 | 5 (5 to 5) | 9 | s0 40 (7 s) |" in out  # (1 + 9) / 2; 9 >= 5 first at 40
+    assert "| stock SAC, stochastic | 1 | s0 1 | 1 (1 to 1) | 2 | s0 not reached |" in out
+    lowest = min((greedy[f] / cpg[f], f) for f in (20, 40))
+    assert f"cpg_sac_arbiter: greedy mixture / CPG alone, seed means from 20 frames on: lowest {lowest[0]:.2f}" in out
+    assert f"AUC greedy mixture / stock SAC: {auc / 5:.2f}" in out
+    assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_stock_without_a_torchrl_checkout_is_named(tmp_path):
+    result = subprocess.run([sys.executable, str(SCRIPT), "stock", "--rl-repo", str(tmp_path)], capture_output=True, text=True)
+    assert result.returncode == 1
+    assert f"no torchrl SAC recipe under {tmp_path}/sota-implementations/sac: pass --rl-repo" in result.stderr
