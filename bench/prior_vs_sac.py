@@ -1,18 +1,18 @@
 """A prior and a learner against the user's alternative: the cpg_sac mixture against torchrl's stock SAC.
 
 Every side is scored by one function (``crail_torchrl.recipe.evaluation.evaluate``) on one evaluation env
-(HalfCheetah-v5, seed ``seed + 1000``), every policy of a seed from the same initial states
+(HalfCheetah-v5, or cheetah-run with ``--backend dm_control``; seed ``seed + 1000``), every policy of a seed from the same initial states
 (``episode_seeds``): ``--episodes`` deterministic episodes every ``--every`` frames, and the same episodes
 with each policy's exploration (pi_bar for the mixture, the CPG with its noise, stock SAC's stochastic
 actor). The sides, HalfCheetah-v5, ``--frames`` frames (100k), batches of 1,000 frames, one update per frame:
 
 - ``mixture``: ``recipes/train.py experiment=cpg_sac`` (the shipped CPG beside the modern SAC module),
-  resumable, in ``runs/prior/<label>_s<seed>``; hydra overrides after ``--`` (for example
+  resumable, in ``runs/prior/<task>/<label>_s<seed>``; hydra overrides after ``--`` (for example
   ``-- agent.mixing_source=arbiter agent.arbiter.scale=gap agent.beta=2.0 agent.hold_steps=50``). Its
   run logs the mixture (greedy and pi_bar), the SAC module inside it and the CPG alone.
 - ``alone``: the same SAC module trained alone (``experiment=single``), 10k uniform random frames first.
 - ``stock``: torchrl's ``sota-implementations/sac`` (``bench/sac_parity.py``'s loop, 10k random frames
-  first); it does not resume. Writes ``docs/prior/stock_s<seed>.csv``.
+  first); it does not resume. Writes ``docs/prior/<task>/stock_s<seed>.csv``.
 - ``report``: per curve, the mean over seeds at every evaluation, the AUC (mean of the evaluations from
   ``--every`` frames to ``--frames``) of every seed with its mean and range, the first frame and training
   seconds at which each seed's mean return reaches ``--reach``, the targets, and a figure with seed bands.
@@ -20,10 +20,10 @@ actor). The sides, HalfCheetah-v5, ``--frames`` frames (100k), batches of 1,000 
     python bench/prior_vs_sac.py mixture --seed 0 -- agent.mixing_source=arbiter
     python bench/prior_vs_sac.py alone --seed 0
     python bench/prior_vs_sac.py stock --seed 0 --rl-repo PATH      # a checkout of pytorch/rl
-    python bench/prior_vs_sac.py report runs/prior/* --figure prior_vs_sac.png
+    python bench/prior_vs_sac.py report --figure prior_vs_sac.png   # every run under runs/prior/<task>
 
 Training seconds are collection and updates on this machine (``train/seconds`` of a run; the stock loop
-timed the same way), evaluations excluded. ``--export docs/prior`` copies each run's summary
+timed the same way), evaluations excluded. ``--export docs/prior/HalfCheetah-v5`` copies each run's summary
 (``export_summary``) for the docs.
 """
 from __future__ import annotations
@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 RUNS = ROOT / "runs" / "prior"
 DOCS = ROOT / "docs" / "prior"
-TASK = "HalfCheetah-v5"
+TASKS = {"gymnasium": "HalfCheetah-v5", "dm_control": "cheetah-run"}
 MODULE = "sac2_nn256"
 # curve label -> (run kind, the run's eval folder, the file)
 CURVES = {
@@ -56,7 +56,7 @@ CURVES = {
 
 
 def protocol(args) -> list[str]:
-    return [f"env.task={TASK}", f"seed={args.seed}", f"collector.total_frames={args.frames}",
+    return [f"env.task={args.task}", f"env.backend={args.backend}", f"seed={args.seed}", f"collector.total_frames={args.frames}",
             "collector.frames_per_batch=1000", "collector.updates_per_frame=1", f"eval.every_frames={args.every}",
             f"eval.episodes={args.episodes}", "eval.same_initial_states=true", "eval.stochastic_modules=true",
             f"checkpoint.every_frames={args.every}", f"threads={args.threads}", "logger.progress=false"]
@@ -93,7 +93,7 @@ def run_stock(args) -> Path:
     from crail_torchrl.recipe.evaluation import episode_seeds, evaluate
     from sac_parity import stock_sac
 
-    eval_env = make_env(TASK, seed=args.seed + 1000, max_episode_steps=1000)  # the recipe's evaluation env
+    eval_env = make_env(args.task, args.backend, seed=args.seed + 1000, max_episode_steps=1000)  # the recipe's
     seeds = episode_seeds(args.seed, args.episodes)
     rows = []
 
@@ -104,7 +104,7 @@ def run_stock(args) -> Path:
         print(f"stock s{args.seed} {frames} frames: {greedy:.1f} (stochastic {stochastic:.1f}), {seconds:.0f} s",
               flush=True)
 
-    stock_sac(args.rl_repo, args.seed, args.frames, on_eval)
+    stock_sac(args.rl_repo, args.seed, args.frames, on_eval, args.task, args.backend)
     path = Path(args.stock_dir) / f"stock_s{args.seed}.csv"
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
@@ -238,11 +238,11 @@ def report(args) -> list[dict]:
         for line in targets({r["curve"]: r for r in rows}, label, args.every, args.frames):
             print(line)
     if args.figure:
-        figure(curves, args.figure)
+        figure(curves, args.figure, args.task)
     return rows
 
 
-def figure(curves: dict, path: str) -> None:
+def figure(curves: dict, path: str, task: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -258,7 +258,7 @@ def figure(curves: dict, path: str) -> None:
         ax.fill_between(frames, table.min(0).values, table.max(0).values, color=line.get_color(), alpha=0.15)
     ax.set_xlabel("frames (env steps)")
     ax.set_ylabel("mean return")
-    ax.set_title(f"{TASK}: mean over seeds, band min to max")
+    ax.set_title(f"{task}: mean over seeds, band min to max")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -273,12 +273,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("side", choices=["mixture", "alone", "stock", "report"])
     parser.add_argument("runs_to_report", nargs="*", help="report: run folders (default: every one under --runs)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--backend", choices=sorted(TASKS), default="gymnasium",
+                        help="gymnasium: HalfCheetah-v5; dm_control: cheetah-run")
     parser.add_argument("--frames", type=int, default=100_000)
     parser.add_argument("--every", type=int, default=10_000, help="frames between evaluations")
     parser.add_argument("--episodes", type=int, default=5, help="episodes per evaluation")
     parser.add_argument("--label", default=None, help="run folder name before _s<seed> (default: cpg_sac, single_sac2_nn256)")
-    parser.add_argument("--runs", default=str(RUNS), help="where the runs live")
-    parser.add_argument("--stock-dir", default=str(DOCS), help="where stock_s<seed>.csv are written and read")
+    parser.add_argument("--runs", default=None, help="where the runs live (default: runs/prior/<task>)")
+    parser.add_argument("--stock-dir", default=None,
+                        help="where stock_s<seed>.csv are written and read (default: docs/prior/<task>)")
     parser.add_argument("--rl-repo", default=None, help="stock: a checkout of pytorch/rl")
     parser.add_argument("--reach", type=float, default=4000.0, help="report: the return to reach")
     parser.add_argument("--figure", default=None, help="report: write the figure here")
@@ -286,6 +289,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     args.overrides = overrides
+    args.task = TASKS[args.backend]
+    args.runs = args.runs or str(RUNS / args.task)
+    args.stock_dir = args.stock_dir or str(DOCS / args.task)
     if args.side == "report":
         report(args)
         return

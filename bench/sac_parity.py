@@ -67,8 +67,9 @@ def run_ours(args) -> list[tuple[int, float]]:
     return [(int(float(s)), float(r)) for s, r in rows if int(float(s)) > 0 and int(float(s)) % 10000 == 0]
 
 
-def stock_sac(rl_repo: str | None, seed: int, frames: int, on_eval) -> None:
-    """torchrl's ``sota-implementations/sac`` (its factories and the loop of its ``sac.py``) on HalfCheetah-v5.
+def stock_sac(rl_repo: str | None, seed: int, frames: int, on_eval, task: str = TASK, backend: str = "gymnasium") -> None:
+    """torchrl's ``sota-implementations/sac`` (its factories and the loop of its ``sac.py``) on ``task``
+    (a Gymnasium id, or ``"<domain>-<task>"`` with ``backend="dm_control"``).
 
     Every 10k frames it calls ``on_eval(frames, seconds, actor)``: ``seconds`` is the time spent
     collecting and updating so far (evaluations excluded), ``actor`` the recipe's policy module."""
@@ -81,8 +82,9 @@ def stock_sac(rl_repo: str | None, seed: int, frames: int, on_eval) -> None:
     import utils as stock  # torchrl's sota-implementations/sac/utils.py
 
     cfg = OmegaConf.load(recipe / "config.yaml")
+    env = {"env.name": task} if backend == "gymnasium" else dict(zip(("env.name", "env.task"), task.split("-", 1)))
     for key, value in {
-        "env.name": TASK, "env.seed": seed, "collector.init_random_frames": 10000,
+        **env, "env.library": backend, "env.seed": seed, "collector.init_random_frames": 10000,
         "collector.total_frames": frames, "collector.env_per_collector": 1, "collector.device": "cpu",
         "network.device": "cpu", "logger.backend": None, "logger.video": False,
     }.items():
