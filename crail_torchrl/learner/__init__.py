@@ -5,8 +5,10 @@ from crail_torchrl.learner.async_learners import VERSION_KEY, AsyncLearners, Lea
 from crail_torchrl.learner.calibration import calibrate_values, returns_to_go, tail_horizon
 from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, CheckedReplayBuffer, make_replay_buffers, sample_sequences
 from crail_torchrl.learner.crail import (
-    ARBITER_DEFAULTS, CRAIL, DEFAULT_LR, MIXING_SOURCES, PAPER_MODULES, grad_clips, parse_module, step_size, step_sizes,
+    ARBITER_DEFAULTS, CRAIL, DEFAULT_LR, MIXING_SOURCES, PAPER_MODULES, grad_clips, module_name, parse_module, step_size,
+    step_sizes,
 )
+from crail_torchrl.learner.module_factory import META_PARAMETERS, ModuleFactory
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
 from crail_torchrl.learner.window_sampler import EpisodeWindowSampler
 from crail_torchrl.learner.wiring import make_mixture
@@ -22,7 +24,9 @@ __all__ = [
     "EpisodeWindowSampler",
     "LearnerError",
     "LearningModule",
+    "META_PARAMETERS",
     "MIXING_SOURCES",
+    "ModuleFactory",
     "NonFiniteLossError",
     "PAPER_MODULES",
     "SEQUENCE_SAMPLERS",
@@ -31,6 +35,7 @@ __all__ = [
     "grad_clips",
     "make_mixture",
     "make_replay_buffers",
+    "module_name",
     "parse_module",
     "returns_to_go",
     "sample_sequences",

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import warnings
-from typing import Any, Mapping, Sequence, TypeVar, overload
+from typing import Any, Mapping, Sequence, overload
 
 import torch
 from tensordict import TensorDictBase
@@ -11,103 +11,27 @@ from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate
 
 from crail_torchrl.learner.acting import ActingPolicy
-from crail_torchrl.learner.module import ALGORITHMS, LearningModule, compile_per_instance
-from crail_torchrl.modules import MixtureActor, StochasticActor, make_actor, make_critic
-from crail_torchrl.networks import PRESETS, RBF_LR, NormalizedRBF, fit_rbf_inputs
-from crail_torchrl.objectives import ArbiterLoss, DDPGBCLoss, ISReinforceLoss, SACBCLoss
+from crail_torchrl.learner.module import LearningModule, compile_per_instance
+from crail_torchrl.learner.module_factory import (
+    DEFAULT_LR, SAC2_DEFAULTS, ModuleFactory, check_meta_parameters, grad_clips, module_name, parse_module, step_size,
+    step_sizes,
+)
+from crail_torchrl.modules import MixtureActor, StochasticActor, make_critic
+from crail_torchrl.networks import PRESETS, NormalizedRBF, fit_rbf_inputs
+from crail_torchrl.objectives import ArbiterLoss
 from crail_torchrl.objectives.bc_targets import pick_states, sample_bc_targets, write_bc_targets
 from crail_torchrl.utils import check_coef
 
 __all__ = ["ARBITER_DEFAULTS", "CRAIL", "DEFAULT_LR", "MIXING_SOURCES", "PAPER_MODULES",
-           "grad_clips", "parse_module", "step_size", "step_sizes"]
+           "grad_clips", "module_name", "parse_module", "step_size", "step_sizes"]
 
 # section 4.1: {SAC, DPG, REINFORCE} x {NN, RBF}
 PAPER_MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "reinforce-rbf")
-_LEARNING = tuple(a for a in ALGORITHMS if a not in ("fixed", "arbiter"))
 # where Eq. 2's values come from: each module's own V_i (the paper's) or one critic scoring every module
 MIXING_SOURCES = ("own", "arbiter")
 # the arbiter's defaults (ArbiterLoss): one (256, 256) Q head scoring each module's mean action
 ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "module", "scale": "none",
                     "gap_decay": 0.99}
-# Adam step sizes (the paper gives none), by algorithm and, more specific, by
-# algorithm-approximator: a zero-initialised RBF readout moves by about lr per
-# update, so it needs a larger step than a network (docs/approximators.md).
-DEFAULT_LR = {
-    "sac": 3e-4, "sac2": 3e-4, "dpg": 1e-3, "reinforce": 1e-4, "fixed": 3e-3, "arbiter": 3e-4,
-    **{f"{algorithm}-rbf": lr for algorithm, lr in RBF_LR.items()},
-}
-# the modern SAC module: torchrl's SAC recipe (two Q networks, squared TD error)
-SAC2_DEFAULTS = {"num_qvalue_nets": 2, "loss_function": "l2"}
-
-
-def parse_module(description: str) -> tuple[str, str]:
-    """``"sac-nn"`` -> ``("sac", "NN")``; raises a ``ValueError`` listing the valid names."""
-    valid = [f"{a}-{p.lower()}" for a in _LEARNING for p in PRESETS]
-    try:
-        algorithm, preset = description.lower().split("-", 1)
-    except (AttributeError, ValueError):
-        raise ValueError(f"Unknown module {description!r}; valid modules: {valid}.") from None
-    if algorithm not in _LEARNING or preset.upper() not in PRESETS:
-        raise ValueError(f"Unknown module {description!r}; valid modules: {valid}.")
-    return algorithm, preset.upper()
-
-
-def step_sizes(lr: Mapping[str, float] | None = None) -> dict[str, float]:
-    """:data:`DEFAULT_LR` updated by ``lr``; a key of ``lr`` replaces every default it covers.
-
-    Keys are an algorithm (``"sac"``: every SAC module) or ``"<algorithm>-<approximator>"``
-    (``"sac-rbf"``); the most specific key wins (:func:`step_size`).
-
-    Examples:
-        >>> from crail_torchrl.learner.crail import step_size, step_sizes
-        >>> lrs = step_sizes({"sac": 1e-3})
-        >>> step_size(lrs, "sac", "RBF"), step_size(lrs, "dpg", "RBF")
-        (0.001, 0.001)
-    """
-    lr = dict(lr or {})
-    _check_module_keys("lr", lr)
-    for key, value in lr.items():
-        if not (isinstance(value, (int, float)) and value > 0):
-            raise ValueError(f"lr[{key!r}] must be a number > 0, got {value!r}.")
-    merged = {k: v for k, v in DEFAULT_LR.items() if k.split("-")[0] not in lr or k in lr}
-    return {**merged, **lr}
-
-
-_Entry = TypeVar("_Entry")
-
-
-def step_size(lrs: Mapping[str, _Entry], algorithm: str, preset: str) -> _Entry:
-    """The entry of module ``algorithm-preset`` in a table keyed like ``lr`` (step sizes,
-    gradient clips): its own entry, else its algorithm's."""
-    return lrs.get(f"{algorithm}-{preset.lower()}", lrs[algorithm])
-
-
-def grad_clips(max_grad_norm: float | Mapping[str, float | None] | None) -> dict[str, float | None]:
-    """Gradient-norm bounds keyed like :func:`step_sizes`: one number bounds every module, a mapping
-    bounds the modules of its keys (algorithm or ``"<algorithm>-<approximator>"``) and no other."""
-    if max_grad_norm is None or isinstance(max_grad_norm, (int, float)):
-        return {a: _check_clip("max_grad_norm", max_grad_norm) for a in ALGORITHMS}
-    _check_module_keys("max_grad_norm", max_grad_norm)
-    return {a: None for a in ALGORITHMS} | {k: _check_clip(f"max_grad_norm[{k!r}]", v) for k, v in max_grad_norm.items()}
-
-
-def _check_module_keys(name: str, table: Mapping) -> None:
-    """The keys of a per-module table (``lr``, ``max_grad_norm``): an algorithm or ``"<algorithm>-<approximator>"``."""
-    specific = {f"{a}-{p.lower()}" for a in ALGORITHMS for p in PRESETS}
-    unknown = set(table) - set(ALGORITHMS) - specific
-    if unknown:
-        raise ValueError(
-            f"Unknown keys in {name}: {sorted(unknown)}; valid: an algorithm {sorted(ALGORITHMS)} "
-            f"or '<algorithm>-<approximator>' with approximator in {[p.lower() for p in PRESETS]}."
-        )
-
-
-def _check_clip(name: str, value: float | None) -> float | None:
-    if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0):
-        raise ValueError(f"{name} must be a number > 0 or None (no clipping), got {value!r}.")
-    return None if value is None else float(value)
-
-
 class CRAIL:
     """Trains every module off-policy from shared replay data; acts through their mixture.
 
@@ -186,6 +110,7 @@ class CRAIL:
         compile: bool = False,
         device: torch.device | str | None = None,
         bc_states: int | None = None,
+        module_options: Mapping[str, Mapping[str, Any]] | None = None,
     ) -> "CRAIL":
         """Builds the modules from a short description.
 
@@ -242,6 +167,11 @@ class CRAIL:
                 this many states of each batch, drawn uniformly (``None``: at every
                 state, the paper's). ``256`` cuts the mixture's BC sample of a
                 K x T = 1,200-step sequence batch to 256 states (docs/losses.md).
+            module_options (mapping, optional): module name -> its own meta-parameters over the
+                shared ones: ``gamma`` (its discount: its TD targets, or its Monte Carlo returns),
+                ``lr``, ``tau`` and ``max_grad_norm`` (docs/learner.md, "Meta-parameters per module").
+                Two modules of one kind need labels: ``["sac2-nn256:short", "sac2-nn256:long"]``
+                are ``sac2_nn256_short`` and ``sac2_nn256_long``.
 
         Examples:
             >>> from torchrl.data import Bounded
@@ -269,63 +199,24 @@ class CRAIL:
             raise ValueError(f"Unknown arbiter preset {arbiter_kwargs['preset']!r}; valid: {sorted(PRESETS)}.")
         lrs = step_sizes(lr)
         clips = grad_clips(max_grad_norm)
-        sac_kwargs = {"num_qvalue_nets": 1, "mixing_value": mixing_value, **(sac_kwargs or {})}
-        sac2_kwargs = {**SAC2_DEFAULTS, "mixing_value": mixing_value, **(sac2_kwargs or {})}
-        reinforce_kwargs = dict(reinforce_kwargs or {})
+        names = [module_name(d) for d in modules] + list(fixed or {})
+        for name in names:
+            if names.count(name) > 1:
+                raise ValueError(f"module {name!r} is listed twice; give two modules of one kind labels of their "
+                                 f"own, 'sac2-nn256:a' and 'sac2-nn256:b' (modules {list(modules)}).")
+        unknown = sorted(set(module_options or {}) - set(names))
+        if unknown:
+            raise ValueError(f"module_options for unknown modules {unknown}; the modules are {names}.")
+        factory = ModuleFactory(
+            obs_dim, action_spec, bc_coef, gamma, tau, lrs, clips, exploration_scale,
+            sac_kwargs={"num_qvalue_nets": 1, "mixing_value": mixing_value, **(sac_kwargs or {})},
+            sac2_kwargs={**SAC2_DEFAULTS, "mixing_value": mixing_value, **(sac2_kwargs or {})},
+            reinforce_kwargs=dict(reinforce_kwargs or {}), fixed_value_preset=fixed_value_preset, compile=compile,
+            device=device,
+            module_options={n: check_meta_parameters(n, o) for n, o in (module_options or {}).items()},
+        )
         act_dim = action_spec.shape[-1]
-        learning: list[LearningModule] = []
-        for description in modules:
-            algorithm, preset = parse_module(description)
-            name = f"{algorithm}_{preset.lower()}"
-            if any(m.name == name for m in learning):
-                raise ValueError(f"module {description!r} is listed twice.")
-            if algorithm == "sac":
-                actor = make_actor(preset, "stochastic", obs_dim, action_spec)
-                loss = SACBCLoss(
-                    actor,
-                    make_critic(preset, "Q", obs_dim, act_dim),
-                    make_critic(preset, "V", obs_dim),
-                    bc_coef=bc_coef,
-                    **sac_kwargs,
-                )
-            elif algorithm == "sac2":
-                actor = make_actor(preset, "state_dependent", obs_dim, action_spec)
-                loss = SACBCLoss(actor, make_critic(preset, "Q", obs_dim, act_dim), bc_coef=bc_coef, **sac2_kwargs)
-            elif algorithm == "dpg":
-                actor = make_actor(preset, "deterministic", obs_dim, action_spec, exploration_scale=exploration_scale)
-                loss = DDPGBCLoss(actor, make_critic(preset, "Q", obs_dim, act_dim), bc_coef=bc_coef)
-            else:
-                actor = make_actor(preset, "stochastic", obs_dim, action_spec)
-                loss = ISReinforceLoss(
-                    actor, make_critic(preset, "V", obs_dim), gamma=gamma, bc_coef=bc_coef, **reinforce_kwargs
-                )
-            loss.to(device)  # before the optimiser: Adam's state follows its parameters' device
-            loss.check_inputs = False  # the replay buffer checks every frame it stores (make_replay_buffers)
-            updater = None
-            if algorithm in ("sac", "sac2", "dpg"):
-                loss.make_value_estimator(gamma=gamma)
-                updater = SoftUpdate(loss, tau=tau)
-            learning.append(
-                LearningModule(
-                    name, algorithm, actor, loss,
-                    torch.optim.Adam(loss.parameters(), lr=step_size(lrs, algorithm, preset), fused=True),
-                    updater, step_size(clips, algorithm, preset), compile,
-                )
-            )
-        for name, policy in (fixed or {}).items():
-            if any(m.name == name for m in learning):
-                raise ValueError(f"fixed controller name {name!r} is already a module name.")
-            loss = ISReinforceLoss(
-                policy, make_critic(fixed_value_preset, "V", obs_dim), gamma=gamma, bc_coef=0.0, **reinforce_kwargs
-            ).to(device)
-            policy.to(device)  # a controller's own buffers (the CPG's amplitudes, phases)
-            loss.check_inputs = False  # the replay buffer checks every frame it stores
-            learning.append(
-                LearningModule(
-                    name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=lrs["fixed"], fused=True), None,
-                    clips["fixed"], compile,
-                )
-            )
+        learning = [factory.learning(d) for d in modules] + [factory.fixed(n, p) for n, p in (fixed or {}).items()]
         if not learning:
             raise ValueError("CRAIL needs at least one module.")
         if not any(isinstance(m.actor, StochasticActor) for m in learning):
