@@ -22,25 +22,34 @@ Data, parameters and versions flow like this:
 - Before every batch the main process pulls the latest published state of every
   module into its mixture; the versions that acted on a batch are stored with it
   (:data:`VERSION_KEY`, ``[*batch, M]``, ``-1`` for frames no module acted on).
+
+On Ray, ``placement`` puts each group's learner on a node that holds a Ray
+custom resource of the group's choice (:class:`PlacedRayTransport`); every
+learner's ``("ready", worker, node)`` report names the node it runs on, and a
+learner lost with its node is named with that node.
 """
 from __future__ import annotations
 
 import io
 import math
+import sys
 import time
 import traceback
 import warnings
-from typing import Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
-from crail_torchrl.learner.async_transport import Buffers, Control, LearnerEnd, RayTransport, Report, SharedMemoryTransport
+from crail_torchrl.learner.async_transport import (Buffers, Control, LearnerEnd, RayTransport, Report, SharedMemoryTransport,
+                                                   _cpu_state, _Hub, _RayEnd)
+from crail_torchrl.learner.checkpoint import buffer_state
 from crail_torchrl.learner.crail import CRAIL
 from crail_torchrl.learner.module import LearningModule
 
-__all__ = ["AsyncLearners", "BACKENDS", "GROUPINGS", "LearnerError", "VERSION_KEY", "approximator", "resolve_groups"]
+__all__ = ["AsyncLearners", "BACKENDS", "GROUPINGS", "LearnerError", "PlacedRayTransport", "VERSION_KEY", "approximator",
+           "check_placement", "resolve_groups"]
 
 BACKENDS = ("processes", "ray")
 # one worker per module | per approximator (the fixed controllers together) | one worker for all modules
@@ -48,6 +57,7 @@ GROUPINGS = ("module", "approximator", "all")
 VERSION_KEY = "module_versions"
 IDLE_SECONDS = 0.002  # a learner with nothing to update waits this long before it looks again
 IDLE_PULL_SECONDS = 0.05  # and pulls the other modules' states at most this often meanwhile
+PLACEMENT_AMOUNT = 0.001  # of its placement resource a learner asks for: a node's resource of 1 takes up to 1000 learners
 
 
 class LearnerError(RuntimeError):
@@ -98,6 +108,31 @@ def resolve_groups(approximators: Mapping[str, str], groups: str | Sequence[Sequ
     return out
 
 
+def check_placement(groups: Sequence[Sequence[str]], placement: Sequence[str | None] | None, key: str = "placement") -> None:
+    """``placement``: ``None`` (every learner anywhere on the Ray cluster), or one entry per group of ``groups``,
+    in their order: the name of a Ray custom resource (the group's learner runs on a node that holds it) or
+    ``None`` (anywhere).
+
+    Examples:
+        >>> check_placement([["sac_nn", "dpg_nn"], ["sac_rbf"]], ["big", None])
+    """
+    if placement is None:
+        return
+    entries = list(placement) if isinstance(placement, Sequence) and not isinstance(placement, str) else None
+    if entries is None or any(not (e is None or (isinstance(e, str) and e)) for e in entries):
+        raise ValueError(f"{key} must be null (every learner anywhere) or a list of one Ray resource name (or null: "
+                         f"anywhere) per group {[list(g) for g in groups]}, got {placement!r}.")
+    if len(entries) != len(groups):
+        raise ValueError(f"{key}={entries!r} has {len(entries)} entries for {len(groups)} groups {[list(g) for g in groups]}; "
+                         "give one Ray resource name (or null: anywhere) per group, in that order.")
+
+
+def _node_id() -> str | None:
+    """The Ray node this process runs on, ``None`` outside Ray (a worker process: torchrl imports Ray there too)."""
+    ray = sys.modules.get("ray")
+    return ray.get_runtime_context().get_node_id() if ray is not None and ray.is_initialized() else None
+
+
 # ----------------------------------------------------------------------------- a learner
 def run_learner(index: int, blob: bytes, group: Sequence[str], end: LearnerEnd, sync_every: int, seed: int, threads: int) -> None:
     """One worker: trains the modules ``group`` of the learner saved in ``blob`` until told to stop.
@@ -122,7 +157,7 @@ def _train(index: int, blob: bytes, group: Sequence[str], end: LearnerEnd, sync_
     held = {n: m.num_updates for n, m in crail.modules.items() if n not in group}  # the other modules' versions here
     for module in own:
         end.publish(module)
-    end.report(("ready", index))
+    end.report(("ready", index, _node_id()))
     terms: dict[str, dict[str, list[float]]] = {m.name: {} for m in own}
     answered, pulled = 0, time.monotonic()
     while True:
@@ -175,6 +210,72 @@ def _unpack(blob: bytes) -> dict[str, dict]:
     return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
 
 
+# ----------------------------------------------------------------------------- placement on a Ray cluster
+STANDARD_RESOURCES = ("CPU", "GPU", "memory", "object_store_memory")  # every other one without ":" is a custom resource
+
+
+class PlacedRayTransport(RayTransport):
+    """:class:`RayTransport` with a node chosen for every learner: the learner of group ``i`` runs on a node
+    that holds Ray custom resource ``placement[i]`` (``ray start --resources='{"<name>": 1}'``; ``None``:
+    anywhere), and the hub runs on this process's node, so that the replay data and the published states
+    outlive any other node.
+
+    Args:
+        crail, transitions, make_replay, num_cpus: as :class:`RayTransport`.
+        placement (sequence): per learner, in the order they start, a Ray resource name or ``None``.
+    """
+
+    def __init__(self, crail: CRAIL, transitions: TensorDictReplayBuffer, make_replay: Callable[[], Buffers],
+                 placement: Sequence[str | None], num_cpus: float = 1.0) -> None:
+        try:
+            import ray
+            from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+        except ImportError as err:
+            raise ImportError("learners on Ray need ray: pip install -e '.[ray]'.") from err
+        if not ray.is_initialized():
+            raise RuntimeError("learners on Ray need a Ray instance: call ray.init(...) first.")
+        self.placement, self.num_cpus, self.transitions = list(placement), num_cpus, transitions
+        self.cpus = ray.cluster_resources().get("CPU", 0.0)
+        self._check_nodes(ray.nodes())
+        self.here = ray.get_runtime_context().get_node_id()
+        hub = ray.remote(num_cpus=0)(_Hub).options(scheduling_strategy=NodeAffinitySchedulingStrategy(self.here, soft=False))
+        _RayEnd.__init__(self, hub.remote(make_replay, buffer_state(transitions), {n: _cpu_state(m) for n, m in crail.modules.items()},
+                                          {n: m.num_updates for n, m in crail.modules.items()}))
+        self.pending: Any = None
+        self.workers: list[Any] = []
+
+    def _check_nodes(self, nodes: list[dict]) -> None:
+        """Every named resource is on a live node, whose CPUs are enough for the learners placed there."""
+        alive = [n for n in nodes if n.get("Alive")]
+        held = sorted({r for n in alive for r in n["Resources"] if ":" not in r and r not in STANDARD_RESOURCES})
+        for name in dict.fromkeys(r for r in self.placement if r is not None):
+            cpus = sum(n["Resources"].get("CPU", 0.0) for n in alive if name in n["Resources"])
+            wanted = self.placement.count(name) * self.num_cpus
+            if not any(name in n["Resources"] for n in alive):
+                raise ValueError(f"no live node of the Ray cluster holds resource {name!r}, which placement asks for; the "
+                                 f"nodes' custom resources: {held} (start a node with ray start --resources='{{\"{name}\": 1}}').")
+            if wanted > cpus:
+                raise ValueError(f"placement puts {self.placement.count(name)} learners of {self.num_cpus} CPU each on the "
+                                 f"nodes with resource {name!r}, which have {cpus} CPUs in all: put those modules into fewer "
+                                 "groups, or place some elsewhere.")
+
+    def start_worker(self, target: Callable[..., None], args: Sequence[Any]) -> None:
+        import ray
+
+        if (len(self.workers) + 1) * self.num_cpus > self.cpus:  # it would wait for a CPU for ever
+            raise ValueError(f"learner {len(self.workers) + 1} needs {self.num_cpus} CPU like the others, and the Ray "
+                             f"cluster has {self.cpus} CPUs in all: put the modules into fewer groups.")
+        name = self.placement[len(self.workers)]
+        resources = {} if name is None else {name: PLACEMENT_AMOUNT}
+        self.workers.append(ray.remote(num_cpus=self.num_cpus, max_retries=0, resources=resources)(target).remote(*args))
+
+    def hub_node(self) -> str:
+        """The node the hub runs on (this process's)."""
+        import ray
+
+        return ray.get(self.hub.__ray_call__.remote(lambda hub: ray.get_runtime_context().get_node_id()))
+
+
 # ----------------------------------------------------------------------------- the main process's side
 class AsyncLearners:
     """Trains the modules of ``crail`` in workers, each group on its own clock; ``crail`` acts with their
@@ -196,6 +297,10 @@ class AsyncLearners:
             of one CPU each; ``ray.init`` first). Defaults to ``"processes"``.
         make_replay (callable): with ``backend="ray"``, builds the replay host's views like
             ``transitions`` and ``sequences``.
+        placement (sequence): with ``backend="ray"``, where each group's learner runs: one entry per
+            group of ``groups`` (in the order :func:`resolve_groups` gives), the name of a Ray custom
+            resource (the learner runs on a node that holds it) or ``None`` (anywhere); the hub then runs
+            on this process's node. Defaults to ``None``: every learner and the hub wherever Ray puts them.
         threads (int): torch threads of each worker. Defaults to 1.
         seed (int): seeds the workers (worker ``i``: ``seed + i``). Defaults to 0.
         timeout (float): seconds to wait for the workers to start or to answer. Defaults to 600.
@@ -204,7 +309,8 @@ class AsyncLearners:
     def __init__(
         self, crail: CRAIL, transitions: TensorDictReplayBuffer, sequences: TensorDictReplayBuffer, *,
         groups: str | Sequence[Sequence[str]] = "approximator", sync_every: int = 50, backend: str = "processes",
-        make_replay: Callable[[], Buffers] | None = None, threads: int = 1, seed: int = 0, timeout: float = 600.0,
+        make_replay: Callable[[], Buffers] | None = None, placement: Sequence[str | None] | None = None, threads: int = 1,
+        seed: int = 0, timeout: float = 600.0,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"Unknown backend {backend!r}; valid backends: {list(BACKENDS)}.")
@@ -214,6 +320,11 @@ class AsyncLearners:
             raise ValueError(f"sync_every must be a positive integer, got {sync_every!r}.")
         self.crail, self.transitions, self.sequences = crail, transitions, sequences
         self.groups = resolve_groups({n: approximator(m) for n, m in crail.modules.items()}, groups)
+        check_placement(self.groups, placement)
+        if placement is not None and backend != "ray":
+            raise ValueError(f"placement={list(placement)!r} chooses Ray nodes; it needs backend='ray', got {backend!r}.")
+        self.placement = None if placement is None else list(placement)
+        self.nodes: dict[int, str | None] = {}  # worker -> the Ray node it runs on, from its ready report
         self.sync_every, self.backend, self.make_replay = sync_every, backend, make_replay
         self.threads, self.seed, self.timeout = threads, seed, timeout
         self.versions = {n: m.num_updates for n, m in crail.modules.items()}  # the versions the mixture acts with
@@ -234,7 +345,10 @@ class AsyncLearners:
             self.transport = SharedMemoryTransport(self.crail, self.transitions, self.sequences)
         else:
             assert self.make_replay is not None
-            self.transport = RayTransport(self.crail, self.transitions, self.make_replay)
+            if self.placement is None:
+                self.transport = RayTransport(self.crail, self.transitions, self.make_replay)
+            else:
+                self.transport = PlacedRayTransport(self.crail, self.transitions, self.make_replay, self.placement)
         self.allow(allowance)
         buf = io.BytesIO()
         torch.save(self.crail, buf)
@@ -334,18 +448,29 @@ class AsyncLearners:
         for item in reports:
             kind = item[0]
             if kind == "error":
-                raise LearnerError(f"the learner of modules {self.groups[item[1]]} failed:\n{item[2]}")
+                raise LearnerError(f"the learner of modules {self.groups[item[1]]}{self._where(item[1])} failed:\n{item[2]}")
             if kind == "logs":
                 self._logs.setdefault(item[1], []).append(item[3])
             elif kind == "ready":
                 self._answers.setdefault(("ready", 0), {})[str(item[1])] = b""
+                self.nodes[item[1]] = item[2]
             elif kind == "state":
                 self._answers.setdefault(("state", item[2]), {})[str(item[1])] = item[3]
             elif kind == "final":
                 self._answers.setdefault(("final", 0), {})[str(item[1])] = item[2]
         if failed:
             i, how = next(iter(failed.items()))
-            raise LearnerError(f"the learner of modules {self.groups[i]} stopped: {how}.")
+            raise LearnerError(f"the learner of modules {self.groups[i]}{self._where(i)} stopped: {how}.")
+
+    def _where(self, worker: int) -> str:
+        """Where a learner ran, for its error: its Ray node, the resource that placed it there and every
+        group that was on that node (nothing for worker processes, or before the learner was ready)."""
+        node = self.nodes.get(worker)
+        if node is None:
+            return ""
+        placed = "" if self.placement is None or self.placement[worker] is None else f", placed by resource {self.placement[worker]!r}"
+        there = [self.groups[i] for i, n in self.nodes.items() if n == node]
+        return f" on Ray node {node}{placed} (the modules on that node: {there})"
 
     def _wait(self, what: str | tuple[str, int]) -> dict[str, bytes]:
         """Every worker's answer ``what`` (``"ready"``, ``"final"`` or ``("state", request)``), by worker."""
