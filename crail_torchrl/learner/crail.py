@@ -8,7 +8,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded
-from torchrl.objectives import SoftUpdate
 
 from crail_torchrl.learner.acting import ActingPolicy
 from crail_torchrl.learner.module import LearningModule, compile_per_instance
@@ -16,9 +15,8 @@ from crail_torchrl.learner.module_factory import (
     DEFAULT_LR, SAC2_DEFAULTS, ModuleFactory, check_meta_parameters, grad_clips, module_name, parse_module, step_size,
     step_sizes,
 )
-from crail_torchrl.modules import MixtureActor, StochasticActor, make_critic
+from crail_torchrl.modules import MixtureActor, StochasticActor
 from crail_torchrl.networks import PRESETS, NormalizedRBF, fit_rbf_inputs
-from crail_torchrl.objectives import ArbiterLoss
 from crail_torchrl.objectives.bc_targets import pick_states, sample_bc_targets, write_bc_targets
 from crail_torchrl.utils import check_coef
 
@@ -56,17 +54,28 @@ class CRAIL:
         arbiter (LearningModule, optional): the critic that scores every module for the
             mixture (``algorithm="arbiter"``, an :class:`~crail_torchrl.objectives.ArbiterLoss`);
             :meth:`update` trains it on the transitions. Defaults to ``None`` (the paper's Eq. 2).
+        factory (ModuleFactory, optional): builds modules from descriptions for :meth:`add_module`
+            (:meth:`build` gives one). arbiter_kwargs (mapping, optional): the arbiter's options
+            (``ARBITER_DEFAULTS``), to rebuild it over a new set of modules.
     """
 
     def __init__(
         self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int, compile: bool = False,
-        bc_states: int | None = None, arbiter: LearningModule | None = None,
+        bc_states: int | None = None, arbiter: LearningModule | None = None, factory: ModuleFactory | None = None,
+        arbiter_kwargs: Mapping[str, Any] | None = None,
     ) -> None:
         if bc_states is not None and (isinstance(bc_states, bool) or not isinstance(bc_states, int) or bc_states < 1):
             raise ValueError(f"bc_states must be None (every state) or an integer >= 1, got {bc_states!r}.")
         self.modules = {m.name: m for m in modules}
         self.arbiter = arbiter  # the critic behind Eq. 2's values (mixing_source="arbiter"), trained on transitions
         self.mixture = mixture
+        self.factory = factory  # builds the modules added later (add_module) as the first ones were
+        self.arbiter_kwargs = None if arbiter_kwargs is None else dict(arbiter_kwargs)
+        self.descriptions: dict[str, str] = {}  # name -> description of the modules built from one
+        self.retired: dict[str, LearningModule] = {}  # retired modules, kept (and checkpointed) for their history
+        self.initial = list(self.modules)  # the set it was built with: a checkpoint's changes start from it
+        for m in modules:
+            self._wire_behaviour_density(m)
         # pi_bar sampled afresh at replay states for every loss's BC term (Eq. 5, 16): the learner owns the targets
         self.bc_policy = mixture.as_stepwise()
         self.seq_len = int(seq_len)
@@ -215,7 +224,6 @@ class CRAIL:
             device=device,
             module_options={n: check_meta_parameters(n, o) for n, o in (module_options or {}).items()},
         )
-        act_dim = action_spec.shape[-1]
         learning = [factory.learning(d) for d in modules] + [factory.fixed(n, p) for n, p in (fixed or {}).items()]
         if not learning:
             raise ValueError("CRAIL needs at least one module.")
@@ -228,17 +236,7 @@ class CRAIL:
             )
         arbiter = None
         if mixing_source == "arbiter":
-            options = dict(arbiter_kwargs)
-            preset = str(options.pop("preset")).upper()
-            outputs = len(learning) if options["bootstrap"] == "module" else 1
-            arbiter_loss = ArbiterLoss(make_critic(preset, "Q", obs_dim, act_dim, outputs=outputs), [m.actor for m in learning],
-                                       beta=beta, names=[m.name for m in learning], **options).to(device)
-            arbiter_loss.make_value_estimator(gamma=gamma)
-            arbiter = LearningModule(
-                "arbiter", "arbiter", arbiter_loss.qvalue_network, arbiter_loss,
-                torch.optim.Adam(arbiter_loss.parameters(), lr=step_size(lrs, "arbiter", preset), fused=True),
-                SoftUpdate(arbiter_loss, tau=tau), step_size(clips, "arbiter", preset), compile,
-            )
+            arbiter = factory.arbiter(arbiter_kwargs, [m.actor for m in learning], [m.name for m in learning], beta)
         mixture = MixtureActor(
             [m.actor for m in learning],
             [m.value_network for m in learning],
@@ -248,15 +246,10 @@ class CRAIL:
             scorer=None if arbiter is None else arbiter.loss,
             hold_steps=hold_steps,
         ).to(device)  # its own state is the offsets b of Eq. 2; the components were moved with their losses
-        for m in learning:
-            # the behaviour density in the ratios (Eq. 4): an episodic mixture (Alg. 2) acts with the module it
-            # chose at x_0 for the whole episode (a held one, for hold_steps), so the density of the window's
-            # actions, given those choices, is pi_selected, not the per-step mixture; CLIS's truncated ratio is
-            # pi_i / pi_selected (docs/losses.md)
-            held = mode == "episodic" or hold_steps > 1
-            if m.data == "sequences" and (held or m.loss.weighting.endswith("truncated")):
-                m.loss.set_keys(behaviour_log_prob="selected_log_prob")
-        return cls(learning, mixture, seq_len, compile, bc_states, arbiter)
+        crail = cls(learning, mixture, seq_len, compile, bc_states, arbiter, factory,
+                    arbiter_kwargs if mixing_source == "arbiter" else None)
+        crail.descriptions = {module_name(d): d for d in modules}
+        return crail
 
     # ------------------------------------------------------------------ training
     @property
@@ -404,15 +397,123 @@ class CRAIL:
             losses["arbiter"] = self.arbiter.loss
         return ActingPolicy(self.mixture, losses)
 
+    # ------------------------------------------------------------ a changing set of modules
+    def _wire_behaviour_density(self, module: LearningModule) -> None:
+        """The behaviour density in a sequence module's ratios (Eq. 4). An episodic mixture (Alg. 2) acts with the
+        module it chose at x_0 for the whole episode (a held one, with hold_steps), so the density of the window's
+        actions, given those choices, is pi_selected, not the per-step mixture; CLIS's truncated ratio is
+        pi_i / pi_selected (docs/losses.md). Every stored density stays the one that acted."""
+        held = self.mixture.mode == "episodic" or self.mixture.hold_steps > 1
+        if module.data == "sequences" and (held or module.loss.weighting.endswith("truncated")):
+            module.loss.set_keys(behaviour_log_prob="selected_log_prob")
+
+    def add_module(self, module: str | LearningModule, **options: Any) -> LearningModule:
+        """Adds a module while training, last in mixture order, and returns it.
+
+        ``module`` is a description (``"sac2-nn256"``, ``"dpg-rbf:b"``), built as :meth:`build` built the first
+        modules (``options``: its own ``gamma``, ``lr``, ``tau``, ``max_grad_norm``), or a
+        :class:`LearningModule` built by you. The mixture, the BC target, the arbiter (rebuilt over the new set:
+        its critic, target and optimiser state kept, a new module's head starting at the others' mean) and the
+        checkpoint follow. The stored densities stay valid: each is the density that acted.
+        """
+        if isinstance(module, str):
+            if self.factory is None:
+                raise ValueError(f"this learner has no ModuleFactory to build {module!r} (it was not made by "
+                                 "CRAIL.build): pass a LearningModule.")
+            name = module_name(module)
+            self._check_new_name(name)
+            if options:
+                self.factory.module_options[name] = check_meta_parameters(name, options)
+            description: str | None = module
+            learning = any(m.algorithm != "fixed" for m in self.modules.values())
+            module = self.factory.learning(module, bc_coef=self.bc_coef if learning else None)  # eta as it is now
+        else:
+            if options:
+                raise TypeError(f"options {sorted(options)} apply to a module built from a description; "
+                                f"{module.name!r} is built already.")
+            if module.algorithm == "arbiter":
+                raise ValueError("the arbiter scores the modules; it is not one of them.")
+            description = None
+            self._check_new_name(module.name)
+        names = [*self.modules, module.name]
+        arbiter = self._arbiter_over([*(m.actor for m in self.modules.values()), module.actor], names,
+                                     [*range(len(self.modules)), None])
+        self.mixture.add_component(module.actor, module.value_network, module.name,
+                                   scorer=None if arbiter is None else arbiter.loss)
+        self._wire_behaviour_density(module)
+        self.modules[module.name] = module
+        if description is not None:
+            self.descriptions[module.name] = description
+        self.arbiter = arbiter if arbiter is not None else self.arbiter
+        self.bc_policy = self.mixture.as_stepwise()
+        return module
+
+    def retire_module(self, name: str) -> LearningModule:
+        """Takes module ``name`` out of the mixture and out of training, and keeps it in :attr:`retired` (and in
+        the checkpoint) for its history. At least one module stays. Returns it."""
+        if name not in self.modules:
+            raise ValueError(f"no module named {name!r} to retire; the modules are {list(self.modules)}.")
+        if len(self.modules) == 1:
+            raise ValueError(f"{name!r} is the last module; CRAIL needs at least one.")
+        keep = [i for i, n in enumerate(self.modules) if n != name]
+        rest = [m for n, m in self.modules.items() if n != name]
+        arbiter = self._arbiter_over([m.actor for m in rest], [m.name for m in rest], keep)
+        self.mixture.remove_component(name, scorer=None if arbiter is None else arbiter.loss)
+        module = self.retired[name] = self.modules.pop(name)
+        self.arbiter = arbiter if arbiter is not None else self.arbiter
+        self.bc_policy = self.mixture.as_stepwise()
+        if not any(isinstance(m.actor, StochasticActor) for m in self.modules.values()):
+            warnings.warn(f"after retiring {name!r} no module is stochastic (SAC or REINFORCE): the paper "
+                          "(section 3.2.3) needs one for exploration.", UserWarning, stacklevel=2)
+        return module
+
+    def _check_new_name(self, name: str) -> None:
+        if name in self.modules:
+            raise ValueError(f"a module named {name!r} is already in the learner {list(self.modules)}; give the new "
+                             f"one a label of its own ('<algorithm>-<approximator>:<label>').")
+        if name in self.retired:
+            raise ValueError(f"{name!r} is a retired module, kept with its history; give the new one a label of "
+                             f"its own ('<algorithm>-<approximator>:<label>').")
+
+    def _arbiter_over(self, actors: list, names: list[str], keep: list[int | None]) -> LearningModule | None:
+        """The arbiter over a new set of modules, its critic, target, gap and Adam moments carried over."""
+        if self.arbiter is None:
+            return None
+        if self.factory is None or self.arbiter_kwargs is None:
+            raise ValueError("this learner's arbiter was not made by CRAIL.build, so it cannot be rebuilt over a new "
+                             "set of modules.")
+        old = self.arbiter
+        new = self.factory.arbiter(self.arbiter_kwargs, actors, names, self.mixture.beta)
+        new.loss.load_resized(old.loss, keep)
+        moments = dict(old.loss.named_parameters())
+        for key, param in new.loss.named_parameters():
+            state = old.optimizer.state.get(moments[key])
+            if state:
+                flat = key.split(".", 1)[1]  # after "qvalue_network_params."
+                new.optimizer.state[param] = {k: old.loss.resize_like(flat, v, keep) if k != "step" else v.clone()
+                                              for k, v in state.items()}
+        new.num_updates = old.num_updates
+        return new
+
     # --------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
+        """Every module's state (the retired ones' too), the mixture's order, beta and offsets, the arbiter's, and
+        what :meth:`load_state_dict` needs to rebuild a set that changed (descriptions, module options)."""
         state = {"modules": {n: m.state_dict() for n, m in self.modules.items()}, "beta": self.mixture.beta,
-                 "value_offsets": self.mixture.value_offsets_by_name()}
+                 "value_offsets": self.mixture.value_offsets_by_name(), "order": list(self.modules),
+                 "initial": list(self.initial),
+                 "retired": {n: m.state_dict() for n, m in self.retired.items()},
+                 "descriptions": dict(self.descriptions),
+                 "module_options": {} if self.factory is None else dict(self.factory.module_options)}
         if self.arbiter is not None:
             state["arbiter"] = self.arbiter.state_dict()
         return state
 
     def load_state_dict(self, state: dict) -> None:
+        """Restores :meth:`state_dict`. A checkpoint taken after :meth:`add_module` or :meth:`retire_module` is
+        loaded into a learner built with the first set: the set is changed to the saved one first."""
+        if "order" in state and state.get("initial") == list(self.modules) and not self.retired:
+            self._follow_set(state)  # built as the run started: its changes are replayed
         names = sorted(state.get("modules", {}))
         if names != sorted(self.modules):
             raise ValueError(f"checkpoint holds modules {names}, this learner has {sorted(self.modules)}.")
@@ -421,8 +522,33 @@ class CRAIL:
                              f"{'one' if self.arbiter is not None else 'none'} (mixing_source): build it as the run was.")
         for n, m in self.modules.items():
             m.load_state_dict(state["modules"][n])
+        for n, m in self.retired.items():
+            m.load_state_dict(state["retired"][n])
         if self.arbiter is not None:
             self.arbiter.load_state_dict(state["arbiter"])
         self.mixture.beta = state["beta"]
         # b of Eq. 2; a checkpoint written before the offsets existed holds none: the paper's zeros
         self.mixture.set_value_offsets(state.get("value_offsets", [0.0] * self.mixture.num_components))
+
+    def _follow_set(self, state: dict) -> None:
+        """Retires and adds modules until this learner's set, order and retired modules are the checkpoint's."""
+        order, retired = list(state["order"]), dict(state.get("retired", {}))
+        descriptions, options = state.get("descriptions", {}), state.get("module_options", {})
+
+        def build(name: str) -> LearningModule | str:
+            if name not in descriptions:
+                raise ValueError(f"checkpoint holds module {name!r}, which was added as a LearningModule: add it to "
+                                 f"this learner with add_module before loading.")
+            return descriptions[name]
+
+        for name in [n for n in self.modules if n not in order]:
+            if name not in retired:
+                raise ValueError(f"checkpoint holds modules {sorted(order)}, this learner has {sorted(self.modules)}.")
+            self.retire_module(name)
+        for name in [n for n in order if n not in self.modules]:
+            self.add_module(build(name), **options.get(name, {}))
+        for name in [n for n in retired if n not in self.retired]:  # added, then retired: kept for their history
+            self.add_module(build(name), **options.get(name, {}))
+            self.retire_module(name)
+        if list(self.modules) != order:
+            raise ValueError(f"checkpoint's mixture order is {order}, this learner's {list(self.modules)}.")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Any, Mapping, TypeVar
+from typing import Any, Mapping, Sequence, TypeVar
 
 import torch
 from torchrl.data import Bounded
@@ -14,7 +14,7 @@ from torchrl.objectives import SoftUpdate
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule
 from crail_torchrl.modules import make_actor, make_critic
 from crail_torchrl.networks import PRESETS, RBF_LR
-from crail_torchrl.objectives import DDPGBCLoss, ISReinforceLoss, SACBCLoss
+from crail_torchrl.objectives import ArbiterLoss, DDPGBCLoss, ISReinforceLoss, SACBCLoss
 
 __all__ = ["DEFAULT_LR", "META_PARAMETERS", "ModuleFactory", "SAC2_DEFAULTS", "grad_clips", "module_name",
            "parse_module", "step_size", "step_sizes"]
@@ -200,3 +200,19 @@ class ModuleFactory:
         loss.check_inputs = False  # the replay buffer checks every frame it stores
         return LearningModule(name, "fixed", policy, loss, torch.optim.Adam(loss.parameters(), lr=meta["lr"], fused=True),
                               None, meta["max_grad_norm"], self.compile)
+
+    def arbiter(self, options: Mapping[str, Any], actors: Sequence[torch.nn.Module], names: Sequence[str],
+                beta: float) -> LearningModule:
+        """The arbiter (``mixing_source="arbiter"``): one critic over ``actors``, with ``options`` as
+        ``ARBITER_DEFAULTS`` (its ``preset``, ``bootstrap``, ...), trained at the learner's discount and rate."""
+        options = dict(options)
+        preset = str(options.pop("preset")).upper()
+        outputs = len(actors) if options["bootstrap"] == "module" else 1
+        critic = make_critic(preset, "Q", self.obs_dim, self.action_spec.shape[-1], outputs=outputs)
+        loss = ArbiterLoss(critic, list(actors), beta=beta, names=list(names), **options).to(self.device)
+        loss.make_value_estimator(gamma=self.gamma)
+        return LearningModule(
+            "arbiter", "arbiter", loss.qvalue_network, loss,
+            torch.optim.Adam(loss.parameters(), lr=step_size(self.lrs, "arbiter", preset), fused=True),
+            SoftUpdate(loss, tau=self.tau), step_size(self.clips, "arbiter", preset), self.compile,
+        )

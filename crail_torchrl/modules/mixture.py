@@ -179,15 +179,18 @@ class MixtureActor(TensorDictModuleBase):
         set_unregistered(self, "_scorer", scorer)
         if scorer is not None:
             scorer.beta = self.beta
-        in_keys = []
-        for m in actors + values:
-            in_keys += [k for k in m.in_keys if k not in in_keys]
-        in_keys += [k for k in self._carried_keys() if k not in in_keys]
-        self.in_keys = in_keys
         self.register_buffer("value_offsets", torch.zeros(len(actors)))  # b_i, subtracted from V_i in Eq. 2
-        state_keys = [k for a in actors for k in getattr(a, "state_out_keys", [])]
-        self.out_keys = ["action", "action_log_prob", "selected_log_prob", weights_key, values_key, component_key,
-                         *([held_steps_key] if hold_steps > 1 else []), *state_keys]
+        self._set_keys()
+
+    def _set_keys(self) -> None:
+        """``in_keys`` and ``out_keys`` from the components (again after :meth:`add_component`)."""
+        in_keys: list = []
+        for m in self.actors + self.values:
+            in_keys += [k for k in m.in_keys if k not in in_keys]
+        self.in_keys = in_keys + [k for k in self._carried_keys() if k not in in_keys]
+        state_keys = [k for a in self.actors for k in getattr(a, "state_out_keys", [])]
+        self.out_keys = ["action", "action_log_prob", "selected_log_prob", self.weights_key, self.values_key,
+                         self.component_key, *([self.held_steps_key] if self.hold_steps > 1 else []), *state_keys]
 
     def _carried_keys(self) -> list[str]:
         """What the selection rule reads back from the previous step."""
@@ -200,6 +203,51 @@ class MixtureActor(TensorDictModuleBase):
     @property
     def num_components(self) -> int:
         return len(self.actors)
+
+    # ------------------------------------------------------------------ a changing set of components
+    def add_component(self, actor: TensorDictModuleBase, value: TensorDictModuleBase, name: str, offset: float = 0.0,
+                      scorer: Any = None) -> None:
+        """Appends a component (its actor, its value module, its name, its offset b of Eq. 2), last in order.
+        ``scorer``: the scorer over the new set of components, when the mixture has one."""
+        if name in self.names:
+            raise ValueError(f"a component named {name!r} is already in the mixture {self.names}.")
+        spec = _action_spec(actor)
+        if spec != self.spec["action"]:
+            raise ValueError(f"action specs disagree: every component of a mixture must act in the same space, but "
+                             f"the mixture acts in {_describe(self.spec['action'])} and {name!r} in {_describe(spec)}.")
+        self._check_scorer(scorer, len(self.actors) + 1)
+        self.actors.append(actor)
+        self.values.append(value)
+        self.names.append(name)
+        self.value_offsets = torch.cat([self.value_offsets, self.value_offsets.new_tensor([float(offset)])])
+        self._replace_scorer(scorer)
+        self._set_keys()
+
+    def remove_component(self, name: str, scorer: Any = None) -> None:
+        """Removes component ``name`` (its actor and value module are left as they are). At least one stays.
+        ``scorer``: the scorer over the remaining components, when the mixture has one."""
+        if name not in self.names:
+            raise ValueError(f"no component named {name!r}; the components are {self.names}.")
+        if len(self.names) == 1:
+            raise ValueError(f"{name!r} is the mixture's last component; a mixture needs at least one (M >= 1).")
+        self._check_scorer(scorer, len(self.actors) - 1)
+        i = self.names.index(name)
+        del self.actors[i], self.values[i], self.names[i]
+        self.value_offsets = torch.cat([self.value_offsets[:i], self.value_offsets[i + 1:]])
+        self._replace_scorer(scorer)
+        self._set_keys()
+
+    def _check_scorer(self, scorer: Any, count: int) -> None:
+        if (scorer is None) != (self.scorer is None):
+            raise ValueError("a mixture with a scorer needs the scorer over its new set of components, and one "
+                             "without a scorer takes none.")
+        if scorer is not None and len(scorer.actors) != count:
+            raise ValueError(f"the new scorer scores {len(scorer.actors)} actors; the mixture will have {count}.")
+
+    def _replace_scorer(self, scorer: Any) -> None:
+        if scorer is not None:
+            set_unregistered(self, "_scorer", scorer)
+            scorer.beta = self.beta
 
     @property
     def beta(self) -> float:

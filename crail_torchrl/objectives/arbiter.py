@@ -196,6 +196,37 @@ class ArbiterLoss(LossModule):
     def actors(self) -> list[TensorDictModuleBase]:
         return list(self._actors)
 
+    # ----------------------------------------------------------------- another set of modules
+    def output_keys(self) -> list[str]:
+        """The flat keys (as ``named_parameters`` after ``qvalue_network_params.``) of the Q network's last linear
+        layer: one row per module under ``bootstrap="module"``."""
+        last = [n for n, m in self.qvalue_network.module.named_modules() if isinstance(m, torch.nn.Linear)][-1]
+        return [f"module.{last}.weight", f"module.{last}.bias"]
+
+    def resize_like(self, key: str, tensor: torch.Tensor, keep: Sequence[int | None]) -> torch.Tensor:
+        """``tensor`` (a parameter of this arbiter, or its optimiser state, under flat ``key``) for a set of modules
+        in which module ``i`` was module ``keep[i]`` of this one (``None``: a new module). Under
+        ``bootstrap="module"`` the output rows follow their modules, and a new module's row starts at the mean of
+        the others (its score starts at the pooled estimate); every other tensor is kept as it is."""
+        if self.bootstrap != "module" or key not in self.output_keys():
+            return tensor.clone()
+        dim = -2 if key.endswith("weight") else -1
+        mean = tensor.mean(dim, keepdim=True)
+        rows = [mean if k is None else tensor.narrow(dim, k, 1) for k in keep]
+        return torch.cat(rows, dim)
+
+    @torch.no_grad()
+    def load_resized(self, source: "ArbiterLoss", keep: Sequence[int | None]) -> None:
+        """Takes ``source``'s critic, target critic and running gap over this arbiter's modules (``keep``: as in
+        :meth:`resize_like`, ``source``'s index of each of this arbiter's modules, ``None`` for a new one)."""
+        if len(keep) != len(self.actors):
+            raise ValueError(f"keep names {len(keep)} modules; this arbiter scores {len(self.actors)}.")
+        for params, old in ((self.qvalue_network_params, source.qvalue_network_params),
+                            (self.target_qvalue_network_params, source.target_qvalue_network_params)):
+            for key, value in old.flatten_keys(".").items():
+                params.get(tuple(key.split("."))).data.copy_(source.resize_like(key, value.data, keep))
+        self.gap.copy_(source.gap)
+
     # ----------------------------------------------------------------- value estimator
     def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams: float) -> None:
         """The TD(0) target of the module docstring; ``gamma`` is its one hyperparameter."""
