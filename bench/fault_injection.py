@@ -146,7 +146,10 @@ def snapshot(run_dir: Path) -> dict:
             logs[str(path.relative_to(scalars))].append("<cut row>")
     files = load_checkpoint_files(run_dir / "checkpoint", ("state.pt", "buffer.pt"))
     state, buffer = files["state.pt"], files["buffer.pt"]
-    counters = {k: v for k, v in state["counters"].items()}
+    counters = {k: v for k, v in state["counters"].items() if k != "seconds"}  # wall-clock time differs run to run
+    if "schedule" in counters:  # agent.schedule: its decisions and the frames it saw (a resumed episode's weights differ)
+        schedule = counters["schedule"]
+        counters["schedule"] = {**schedule, "history": {n: [f for f, _ in h] for n, h in schedule["history"].items()}}
     updates = {n: m["num_updates"] for n, m in state["learner"]["modules"].items()}
     data = buffer["data"]
     return {

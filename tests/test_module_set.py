@@ -167,3 +167,70 @@ def test_bad_changes_are_named():
     with pytest.raises(ValueError, match=r"module 'reinforce_rbf', which was added as a LearningModule"):
         CRAIL.build(["sac-rbf", "dpg-rbf"], OBS, SPEC, seq_len=T).load_state_dict(crail.state_dict())
     assert isinstance(other.modules["reinforce_rbf"].loss, ISReinforceLoss)
+
+
+# ----------------------------------------------------------------------------- the recipe's schedule
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from hydra import compose, initialize_config_dir  # noqa: E402
+
+import crail_torchrl.recipe as recipe  # noqa: E402
+from crail_torchrl.learner.checkpoint import load_checkpoint_files  # noqa: E402
+from crail_torchrl.recipe.logs import module_changes  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from scripts import load_script  # noqa: E402
+
+faults = load_script("bench/fault_injection.py", "crail_fault_injection_set")
+SCHEDULE = [*faults.TINY, "collector.total_frames=100", "agent.schedule.retire_below=0.99", "agent.schedule.window_frames=20",
+            "agent.schedule.queue=[dpg-rbf,sac2-rbf]", "agent.schedule.min_modules=2"]
+
+
+def config(run_dir, *overrides):
+    with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
+        return compose("config", overrides=[f"run_dir={run_dir}", *SCHEDULE, *overrides])
+
+
+@pytest.mark.xdist_group("resume")
+def test_the_schedule_replaces_modules_logs_why_and_resumes_after_a_kill_across_a_change(tmp_path):
+    reference = tmp_path / "reference"
+    result = recipe.run(config(reference))
+    changes = module_changes(reference)
+    # a module joins at its first batch (20) and is judged 20 frames later: at 40 and at 60 the lower of the two
+    # (every weight is < 0.99) retires and the next queued one takes its place; at 80 the queue is empty and two
+    # modules (min_modules) remain
+    assert [(f, c, m) for f, c, m, _ in changes][1::2] == [(40, "add", "dpg_rbf"), (60, "add", "sac2_rbf")]
+    assert [(f, c) for f, c, _, _ in changes][0::2] == [(40, "retire"), (60, "retire")]
+    assert all("< 0.99 over the last 20 frames" in r for _, c, _, r in changes if c == "retire")
+    state = load_checkpoint_files(reference / "checkpoint", ("state.pt",))["state.pt"]
+    learner = state["learner"]
+    assert learner["order"] == [n for n in ["sac_rbf", "reinforce_rbf", "dpg_rbf", "sac2_rbf"]
+                                if n not in {m for _, c, m, _ in changes if c == "retire"}]
+    assert sorted(learner["retired"]) == sorted(m for _, c, m, _ in changes if c == "retire")
+    assert set(result["eval"]) == set(learner["order"]) | {"mixture", "mixture_stochastic"}
+    # the weights of a module added at 60 start there
+    added = (reference / "logs" / "scalars" / "weights" / "sac2_rbf.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in added] == [80, 100]
+    # killed while storing the 4th batch (frames 61-80), after the checkpoint at 40 and the change at 60
+    run_dir = tmp_path / "run"
+    code, text = faults.run_child(run_dir, SCHEDULE, kill_at="extend:4")
+    assert code == -9, text
+    assert len(module_changes(run_dir)) == 4  # the change at 60 was logged before the kill
+    recipe.run(config(run_dir))
+    assert faults.compare(faults.snapshot(reference), faults.snapshot(run_dir)) == []
+    assert module_changes(run_dir) == changes
+
+
+@pytest.mark.parametrize("override,message", [
+    ("agent.schedule.queue=[ppo-nn]", r"Unknown module 'ppo-nn'"),
+    ("agent.schedule.queue=[sac-rbf]", r"queued modules \['sac_rbf'\] are already in the mixture"),
+    ("agent.schedule.queue=[dpg-rbf,dpg-rbf]", r"the queue lists \['dpg_rbf'\] twice"),
+    ("learner.mode=async", r"agent.schedule.retire_below > 0 changes the set of modules while training, which "
+                           r"learner.mode=async does not follow"),
+    ("+agent.module_options.ppo_nn.gamma=0.9", r"agent.module_options names unknown modules \['ppo_nn'\]"),
+])
+def test_a_bad_schedule_is_refused_before_anything_is_written(tmp_path, override, message):
+    with pytest.raises(ValueError, match=message):
+        recipe.run(config(tmp_path / "run", override))
+    assert not (tmp_path / "run").exists()

@@ -275,8 +275,8 @@ class CRAIL:
         return any(isinstance(sub, NormalizedRBF) for net in networks if net is not None for sub in net.modules())
 
     @torch.no_grad()
-    def fit_rbf_inputs(self, batch: TensorDictBase, **kwargs: Any) -> list[str]:
-        """Fits the input standardisation of every RBF network of every module from replay data.
+    def fit_rbf_inputs(self, batch: TensorDictBase, names: Sequence[str] | None = None, **kwargs: Any) -> list[str]:
+        """Fits the input standardisation of every RBF network of every module (of ``names``) from replay data.
 
         Call it once, after a warm-up and before the first update: the RBF
         bases are placed over the observed range of ``"observation"`` (and
@@ -287,7 +287,8 @@ class CRAIL:
             the fitted networks, as ``"<module>/<network>"``.
         """
         obs, action = batch.get("observation"), batch.get("action")
-        return [f"{n}/{net}" for n, m in self.modules.items() for net in fit_rbf_inputs(m.loss, obs, action, **kwargs)]
+        modules = {n: m for n, m in self.modules.items() if names is None or n in names}
+        return [f"{n}/{net}" for n, m in modules.items() for net in fit_rbf_inputs(m.loss, obs, action, **kwargs)]
 
     def update_module(self, name: str, batch: TensorDictBase) -> TensorDictBase:
         """Trains module ``name`` alone, one step on ``batch`` (its BC targets drawn from the mixture first when

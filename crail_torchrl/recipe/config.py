@@ -19,8 +19,10 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from crail_torchrl.envs import BACKENDS as ENV_BACKENDS
 from crail_torchrl.envs import resolve_task
-from crail_torchrl.learner import MIXING_SOURCES, SEQUENCE_SAMPLERS, parse_module, tail_horizon
-from crail_torchrl.learner.async_learners import BACKENDS, resolve_groups
+from crail_torchrl.learner import MIXING_SOURCES, SEQUENCE_SAMPLERS, module_name, parse_module, tail_horizon
+from crail_torchrl.learner.module_factory import META_PARAMETERS, check_meta_parameters
+from crail_torchrl.learner.module_schedule import ModuleSchedule
+from crail_torchrl.learner.async_learners import BACKENDS, check_placement, resolve_groups
 from crail_torchrl.learner.crail import grad_clips, step_sizes
 from crail_torchrl.modules.mixture import MODES
 from crail_torchrl.networks import PRESETS
@@ -31,7 +33,7 @@ from crail_torchrl.ray_local import keep_on_loopback
 
 __all__ = [
     "CONFIG_DIR", "EXPERIMENTS", "EXPERIMENT_OWNED", "FIXED_CONTROLLERS", "LEARNER_MODES", "LOGGERS", "SCHEMA",
-    "check_experiment_overrides", "check_schema", "episode_steps", "learner_groups", "mass_change_frame",
+    "check_experiment_overrides", "check_schema", "episode_steps", "learner_groups", "learner_placement", "mass_change_frame",
     "module_approximators", "out_of_time", "validate", "validate_learner",
 ]
 
@@ -127,10 +129,11 @@ def nullable(inner: Check, meaning: str, kind: str) -> Check:
     return check
 
 
-def module_list() -> Check:
+def module_list(empty: bool = False) -> Check:
     def check(key: str, value: Any) -> None:
-        if not isinstance(value, list) or not value:
-            raise ValueError(f"{key} must be a non-empty list of modules (e.g. [sac-nn, dpg-rbf]), got {value!r}.")
+        if not isinstance(value, list) or not (value or empty):
+            kind = "a list" if empty else "a non-empty list"
+            raise ValueError(f"{key} must be {kind} of modules (e.g. [sac-nn, dpg-rbf]), got {value!r}.")
         for description in value:
             parse_module(description)  # names the bad module and the valid ones
     return check
@@ -170,6 +173,24 @@ def groups(key: str, value: Any) -> None:
     if isinstance(value, str) or isinstance(value, list):
         return  # the names and their modules: validate_learner (resolve_groups)
     raise ValueError(f"{key} must be a grouping's name or a list of lists of module names, got {value!r}.")
+
+
+def placement(key: str, value: Any) -> None:
+    if value is None or (isinstance(value, list) and all(v is None or (isinstance(v, str) and v) for v in value)):
+        return  # one entry per group: validate_learner (check_placement)
+    raise ValueError(f"{key} must be null (every learner anywhere) or a list of one Ray resource name (or null: "
+                     f"anywhere) per group, got {value!r}.")
+
+
+def module_options_table(key: str, value: Any) -> None:
+    if not isinstance(value, Mapping) or not all(isinstance(v, Mapping) for v in value.values()):
+        raise ValueError(f"{key} must map module names to tables of meta-parameters "
+                         f"({list(META_PARAMETERS)}), got {value!r}.")
+    for name, options in value.items():
+        try:
+            check_meta_parameters(name, options)
+        except ValueError as err:
+            raise ValueError(f"{key}: {err}") from None
 
 
 def mapping(key: str, value: Any) -> None:
@@ -229,6 +250,11 @@ SCHEMA: dict[str, Check] = {
     "agent.value_loss": choice(VALUE_LOSSES, "value losses"),
     "agent.truncation": number(0.0, strict=True),
     "agent.max_grad_norm": clip_table,
+    "agent.module_options": module_options_table,
+    "agent.schedule.retire_below": number(0.0, below=1.0),
+    "agent.schedule.window_frames": positive_int(),
+    "agent.schedule.queue": module_list(empty=True),
+    "agent.schedule.min_modules": positive_int(),
     "collector.total_frames": positive_int(),
     "collector.num_envs": positive_int(),
     "collector.parallel": boolean(),
@@ -242,6 +268,7 @@ SCHEMA: dict[str, Check] = {
     "learner.groups": groups,
     "learner.sync_every": positive_int(),
     "learner.ray_init": mapping,
+    "learner.placement": placement,
     "buffer.capacity": positive_int(),
     "buffer.batch_size": positive_int(),
     "eval.every_frames": positive_int(),
@@ -320,6 +347,29 @@ def validate(cfg: DictConfig) -> None:
         validate_interleaved(cfg, num_envs, workers)
     validate_calibration(cfg)
     validate_learner(cfg, device)
+    validate_module_options(cfg)
+
+
+def validate_module_options(cfg: DictConfig) -> None:
+    """``agent.module_options`` names modules of the run (those of ``agent.schedule.queue`` included), and the
+    schedule can change this run's set."""
+    names = list(module_approximators(cfg))
+    schedule = cfg.agent.get("schedule")
+    if schedule is not None and schedule.retire_below > 0:
+        if cfg.learner.mode == "async":
+            raise ValueError("agent.schedule.retire_below > 0 changes the set of modules while training, which "
+                             "learner.mode=async does not follow (each worker keeps its modules): set "
+                             "learner.mode=sync or agent.schedule.retire_below=0.")
+        if cfg.collector.get("workers", 1) > 1:
+            raise ValueError(f"agent.schedule.retire_below > 0 changes the set of modules while training, which the "
+                             f"collector.workers={cfg.collector.workers} processes would not see (their policy is a "
+                             f"copy): set collector.workers=1 or agent.schedule.retire_below=0.")
+        make_schedule(cfg).check_against(names)  # the queue: valid descriptions, names of their own
+        names += [module_name(d) for d in schedule.queue]
+    unknown = sorted(set(cfg.agent.get("module_options") or {}) - set(names))
+    if unknown:
+        raise ValueError(f"agent.module_options names unknown modules {unknown}; this run's modules are {names} "
+                         f"(a module of experiment.modules 'sac2-nn256:short' is named 'sac2_nn256_short').")
 
 
 def check_device(name: str) -> torch.device:
@@ -384,7 +434,11 @@ def validate_calibration(cfg: DictConfig) -> None:
 def validate_learner(cfg: DictConfig, device: torch.device) -> None:
     """The ``learner.*`` keys: the grouping of the modules, and where asynchronous learners may run."""
     learner = cfg.learner
-    resolve_groups(module_approximators(cfg), learner_groups(cfg), key="learner.groups")
+    groups = resolve_groups(module_approximators(cfg), learner_groups(cfg), key="learner.groups")
+    check_placement(groups, learner_placement(cfg), key="learner.placement")
+    if learner.mode == "async" and learner.placement is not None and learner.backend != "ray":
+        raise ValueError(f"learner.placement={learner_placement(cfg)!r} chooses Ray nodes; it needs learner.backend=ray, "
+                         f"got learner.backend={learner.backend!r}.")
     if learner.mode == "async" and device.type != "cpu":
         raise ValueError(f"learner.mode=async runs on device=cpu only, got device={cfg.device!r}; use device=cpu.")
     if learner.mode == "async" and learner.backend == "ray":
@@ -413,12 +467,20 @@ def check_experiment_overrides(cfg: DictConfig) -> None:
 
 
 # ----------------------------------------------------------------------------- derived values
+def make_schedule(cfg: DictConfig) -> ModuleSchedule | None:
+    """``agent.schedule`` as a :class:`~crail_torchrl.learner.ModuleSchedule`, or ``None`` (a fixed set)."""
+    schedule = cfg.agent.get("schedule")
+    if schedule is None or schedule.retire_below <= 0:
+        return None
+    return ModuleSchedule(list(schedule.queue), float(schedule.retire_below), int(schedule.window_frames),
+                          int(schedule.min_modules))
+
+
 def module_approximators(cfg: DictConfig) -> dict[str, str]:
     """Module name -> approximator, in mixture order (as ``CRAIL.build`` names them; fixed controllers: ``fixed``)."""
     out = {}
     for description in cfg.experiment.modules:
-        algorithm, preset = parse_module(description)
-        out[f"{algorithm}_{preset.lower()}"] = preset.lower()
+        out[module_name(description)] = parse_module(description)[1].lower()
     return out | {name: "fixed" for name in cfg.experiment.fixed}
 
 
@@ -426,6 +488,12 @@ def learner_groups(cfg: DictConfig) -> Any:
     """``learner.groups`` as plain Python (a grouping's name, or lists of module names)."""
     found = cfg.learner.groups
     return OmegaConf.to_container(found) if isinstance(found, ListConfig) else found
+
+
+def learner_placement(cfg: DictConfig) -> list[str | None] | None:
+    """``learner.placement`` as plain Python (``None``, or per group a Ray resource name or ``None``)."""
+    found = cfg.learner.get("placement")
+    return OmegaConf.to_container(found) if isinstance(found, ListConfig) else found  # type: ignore[return-value]
 
 
 def episode_steps(cfg: DictConfig) -> int | None:

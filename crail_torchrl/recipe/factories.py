@@ -22,7 +22,7 @@ from crail_torchrl.learner.async_learners import AsyncLearners
 from crail_torchrl.modules import UniformRandomPolicy
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg
 from crail_torchrl.ray_local import init_ray
-from crail_torchrl.recipe.config import episode_steps, learner_groups
+from crail_torchrl.recipe.config import episode_steps, learner_groups, module_approximators, learner_placement
 
 __all__ = [
     "build", "env_makers", "make_collect_env", "make_collector", "make_fixed_controllers", "make_learners",
@@ -70,7 +70,15 @@ def make_crail(cfg: DictConfig, env: Any) -> CRAIL:
         max_grad_norm=({str(key).replace("_", "-"): value for key, value in agent.max_grad_norm.items()}
                        if isinstance(agent.max_grad_norm, DictConfig) else agent.max_grad_norm),
         compile=cfg.compile, device=cfg.device, bc_states=agent.bc_states,
+        module_options=initial_module_options(cfg),
     )
+
+
+def initial_module_options(cfg: DictConfig) -> dict:
+    """``agent.module_options`` of the modules the run starts with (a queued module's apply when it is added)."""
+    options = cast(dict, OmegaConf.to_container(cfg.agent.module_options)) if cfg.agent.get("module_options") else {}
+    names = set(module_approximators(cfg))
+    return {name: dict(o) for name, o in options.items() if name in names}
 
 
 # ----------------------------------------------------------------------------- envs
@@ -142,12 +150,12 @@ def make_collector(cfg: DictConfig, env: Any, policy: Any, frames: int, worker_e
 def make_learners(cfg: DictConfig, crail: CRAIL, transitions: Any, sequences: Any, frames: int) -> AsyncLearners:
     """``learner.mode=async``: the module learners on ``learner.backend`` (started when updates begin).
     With ``learner.backend=ray``: on the Ray instance this process is connected to, else on a new one
-    started with the non-null ``learner.ray_init`` arguments."""
+    started with the non-null ``learner.ray_init`` arguments; ``learner.placement`` chooses each group's node."""
     make_replay = None
     if cfg.learner.backend == "ray":
         init_ray(OmegaConf.to_container(cfg.learner.ray_init, resolve=True))  # type: ignore[arg-type]
         make_replay = replay_factory(cfg, crail)
     # a resumed run seeds its workers afresh: their replay samples do not repeat the first start's
     return AsyncLearners(crail, transitions, sequences, groups=learner_groups(cfg), sync_every=cfg.learner.sync_every,
-                         backend=cfg.learner.backend, make_replay=make_replay, threads=cfg.threads,
-                         seed=cfg.seed * 1_000_003 + frames)
+                         backend=cfg.learner.backend, make_replay=make_replay, placement=learner_placement(cfg),
+                         threads=cfg.threads, seed=cfg.seed * 1_000_003 + frames)

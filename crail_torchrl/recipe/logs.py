@@ -7,6 +7,7 @@ The training loop writes these names (:class:`RunLogger`), and the figures
     <run_dir>/config.yaml                            the configuration the run started with
     <run_dir>/baselines.json                         the baselines' returns, and "episodes": how many they scored
     <run_dir>/logs/scalars/<key>.csv                 every scalar, torchrl's CSV format (step,value)
+    <run_dir>/logs/module_set.csv                    each change of the set of modules: frame,change,module,reason
     <run_dir>/checkpoint/                            state.pt, buffer.pt, manifest.json
     <run_dir>/figures/, <run_dir>/videos/
 
@@ -16,14 +17,17 @@ constants. The logger is imported when a :class:`RunLogger` is made, so that rea
 """
 from __future__ import annotations
 
+import csv
+import os
 from pathlib import Path
 from typing import Any
 
 __all__ = [
     "BASELINES", "BASELINES_JSON", "BASELINE_EPISODES", "CALIBRATION_FRAMES", "CHECKPOINT", "CONFIG_YAML",
-    "EPISODE_RETURN", "EVAL", "FIGURES", "FPS", "LOGS", "MASS_SCALE", "MIXTURE", "MIXTURE_STOCHASTIC", "RUN_JSON",
+    "EPISODE_RETURN", "EVAL", "FIGURES", "FPS", "LOGS", "MASS_SCALE", "MIXTURE", "MIXTURE_STOCHASTIC", "MODULE_SET", "RUN_JSON",
     "RunLogger", "SCALARS", "SECONDS", "VIDEOS", "WEIGHTS", "calibration_key", "eval_key", "learner_version_key", "loss_key",
-    "mixing_value_key", "scalar_csv", "scalars_dir", "weights_key",
+    "log_module_change", "mixing_value_key", "module_changes", "scalar_csv", "scalars_dir", "truncate_module_changes",
+    "weights_key",
 ]
 
 RUN_JSON = "run.json"
@@ -33,6 +37,7 @@ FIGURES = "figures"
 VIDEOS = "videos"
 LOGS = "logs"  # the logger's experiment folder under run_dir
 SCALARS = "scalars"  # torchrl's CSVLogger folder under it
+MODULE_SET = "module_set.csv"  # under LOGS: frame, change ("retire" | "add"), module, reason
 BASELINES_JSON = "baselines.json"
 BASELINES = ("zero action", "uniform random")  # baselines.json: the return of each baseline policy,
 BASELINE_EPISODES = "episodes"  # and the number of episodes they were scored on
@@ -123,3 +128,33 @@ class RunLogger:
         close = getattr(getattr(self.logger, "experiment", None), "close", None)  # TensorBoard: flush the events
         if callable(close):
             close()
+
+
+# ----------------------------------------------------------------------------- changes of the set of modules
+def log_module_change(run_dir: str | Path, frame: int, change: str, module: str, reason: str) -> None:
+    """Appends one change of the set of modules to ``logs/module_set.csv``."""
+    path = Path(run_dir) / LOGS / MODULE_SET
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a", newline="") as f:
+        csv.writer(f).writerow([frame, change, module, reason])
+
+
+def module_changes(run_dir: str | Path) -> list[tuple[int, str, str, str]]:
+    """Every change logged in ``logs/module_set.csv``, in order: ``(frame, change, module, reason)``."""
+    path = Path(run_dir) / LOGS / MODULE_SET
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return [(int(r[0]), r[1], r[2], r[3]) for r in csv.reader(f) if len(r) == 4 and r[0].isdigit()]
+
+
+def truncate_module_changes(run_dir: str | Path, frames: int) -> None:
+    """Keeps the changes up to ``frames`` (the checkpoint's): a resumed run makes the later ones again."""
+    path = Path(run_dir) / LOGS / MODULE_SET
+    if not path.is_file():
+        return
+    kept = [r for r in module_changes(run_dir) if r[0] <= frames]
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        csv.writer(f).writerows(kept)
+    os.replace(tmp, path)

@@ -7,6 +7,7 @@ resumes it from its checkpoint) and :meth:`Training.train` reads top to bottom::
         store(data)               # into the replay buffer, and the mass change of section 4.2
         update(data)              # updates_per_frame gradient updates of every module (or the async learners')
         log(data)                 # losses, mixing weights and values, episode returns, fps
+        change_modules()          # agent.schedule: retire a module of low weight, add the next queued one
         calibrate()               # agent.calibrate: each module's offset b_i of Eq. 2
         evaluate_and_checkpoint()
     finish()                      # the final evaluation and checkpoint, the table, the baselines, the figures
@@ -27,17 +28,18 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from crail_torchrl.envs import scale_body_mass
-from crail_torchrl.learner import calibrate_values, sample_sequences
+from crail_torchrl.learner import calibrate_values, module_name, sample_sequences
 from crail_torchrl.learner.async_learners import VERSION_KEY, AsyncLearners
 from crail_torchrl.learner.checkpoint import checkpoint_info, find_checkpoint, recover_checkpoint
 from crail_torchrl.learner.run_lock import hold_run_folder
 from crail_torchrl.modules import UniformRandomPolicy
-from crail_torchrl.recipe.config import episode_steps, mass_change_frame, out_of_time
+from crail_torchrl.recipe.config import episode_steps, make_schedule, mass_change_frame, out_of_time
 from crail_torchrl.recipe.evaluation import evaluate_all, final_weights, log_evaluation, make_eval_videos, run_baselines
 from crail_torchrl.recipe.factories import build, env_makers, make_collector, make_learners, set_torch_options
 from crail_torchrl.recipe.logs import (
     CALIBRATION_FRAMES, CHECKPOINT, EPISODE_RETURN, FIGURES, FPS, LOGS, MASS_SCALE, MIXTURE, MIXTURE_STOCHASTIC, SECONDS,
-    RunLogger, calibration_key, learner_version_key, loss_key, mixing_value_key, scalars_dir, weights_key,
+    RunLogger, calibration_key, learner_version_key, log_module_change, loss_key, mixing_value_key, scalars_dir,
+    truncate_module_changes, weights_key,
 )
 from crail_torchrl.recipe.run_dir import (
     check_run_matches, preflight, restore_checkpoint, save_checkpoint, truncate_csv_logs, write_run_files,
@@ -74,10 +76,12 @@ class Training:
                                          "next_checkpoint": cfg.checkpoint.every_frames, "mass_changed": False}
         self.latest_eval: dict[str, float] = {}
         self.traj_offset = 0
+        self.schedule = make_schedule(cfg)  # agent.schedule: the set of modules may change (None: fixed)
         if found is not None:
             self._restore()
         # rows past the checkpoint's frame (all of them without a checkpoint) came from an interrupted run
         truncate_csv_logs(scalars_dir(self.run_dir), self.counters["frames"])
+        truncate_module_changes(self.run_dir, self.counters["frames"])
         write_run_files(self.run_dir, cfg, meta)
         self.logger = RunLogger(cfg.logger.backend, self.run_dir)
         self.videos = make_eval_videos(cfg, self.eval_env, self.run_dir, self.logger, self.modules)
@@ -117,6 +121,9 @@ class Training:
         """The learner, the buffer, the counters and the latest evaluation of the checkpoint."""
         recover_checkpoint(self.run_dir / CHECKPOINT)  # after an interrupted write, the folder found becomes checkpoint/
         self.counters, self.latest_eval = restore_checkpoint(self.run_dir, self.crail, self.transitions)
+        self.modules = list(self.crail.modules)  # the set as it was at the checkpoint
+        if self.schedule is not None and "schedule" in self.counters:
+            self.schedule.load_state_dict(self.counters["schedule"])
         if len(self.transitions):  # new trajectory ids must not continue a stored trajectory
             self.traj_offset = int(self.transitions.storage[: len(self.transitions)]["collector", "traj_ids"].max()) + 1
 
@@ -141,6 +148,7 @@ class Training:
                 self.store(data)
                 logs = self.update(data)
                 self.log(data, logs, frames)
+                self.change_modules()
                 self.calibrate()
                 self.evaluate_and_checkpoint()
                 self.bar.update(frames)
@@ -178,7 +186,11 @@ class Training:
         """The batch into the replay buffer (with the versions of the modules that acted, for async learners),
         the frame count, and the mass change once its frame is reached."""
         if self.learners is None:
-            self.transitions.extend(data.reshape(-1))
+            flat = data.reshape(-1)
+            if self.schedule is not None:  # one entry per module: their number changes, the storage's shapes do not
+                mixture = self.crail.mixture
+                flat = flat.exclude(mixture.weights_key, mixture.values_key)
+            self.transitions.extend(flat)
         else:  # the versions of the modules that acted (-1: warm-up frames), stored with the frames
             acted = self.crail.mixture.weights_key in data.keys()
             data.set(VERSION_KEY, self.learners.acting_versions(data.batch_size, acted=acted))
@@ -252,6 +264,27 @@ class Training:
         log_scalar(SECONDS, self.counters["seconds"], step=step)
         self.fps, self.t_last = frames / (now - self.t_last), now
         log_scalar(FPS, self.fps, step=step)
+
+    def change_modules(self) -> None:
+        """``agent.schedule``: a module whose mean weight stayed low retires and the next queued module takes its
+        place (section 5); each change is logged in ``logs/module_set.csv`` with its frame and reason."""
+        if self.schedule is None or self.weights is None:
+            return
+        step = self.counters["frames"]
+        self.schedule.observe(step, dict(zip(self.modules, self.weights.tolist())))
+        for change in self.schedule.decide(step, self.modules):
+            if change.change == "retire":
+                self.crail.retire_module(change.module)
+            else:
+                options = self.cfg.agent.get("module_options") or {}
+                added = self.crail.add_module(change.module, **dict(options.get(module_name(change.module), {})))
+                change = change._replace(module=added.name)
+                if self.counters.get("rbf_fitted"):  # its RBF bases over the range observed so far, as the others'
+                    self.crail.fit_rbf_inputs(self.transitions.storage[: len(self.transitions)], names=[added.name])
+            log_module_change(self.run_dir, *change)
+            print(f"frame {step}: {change.change} {change.module} ({change.reason})", flush=True)
+        self.modules = list(self.crail.modules)
+        self.counters["schedule"] = self.schedule.state_dict()
 
     def calibrate(self) -> None:
         """``agent.calibrate.every_frames``: b_i of Eq. 2, each module's measured optimism, set before the

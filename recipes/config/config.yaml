@@ -71,6 +71,14 @@ agent:
   truncation: 10.0           # C of the truncated ratio min(rho, C)
   max_grad_norm:             # gradient-norm clipping by algorithm or algorithm_approximator; a module of no
     reinforce: 10.0          # key is not clipped (as torchrl's SAC and DDPG recipes). A number clips every module.
+  module_options: {}         # module name -> its own gamma, lr, tau, max_grad_norm over the values above, e.g.
+                             # +agent.module_options.sac2_nn256_short.gamma=0.9 with experiment.modules=[sac2-nn256:short,sac2-nn256:long]
+  schedule:                  # a changing set of modules (section 5; docs/learner.md, "A changing set of modules")
+    retire_below: 0.0        # 0: the set never changes; else a module whose mean weight stayed below this over the
+    window_frames: 5000      # last window_frames frames (and that joined at least that long ago) retires, and
+    queue: []                # the next module of the queue (descriptions, e.g. [sac2-nn256]) takes its place;
+    min_modules: 1           # with the queue empty, modules retire while more than min_modules remain. Each
+                             # change: run_dir/logs/module_set.csv (frame, change, module, reason)
 
 collector:
   total_frames: 6000         # environment steps in all
@@ -100,6 +108,9 @@ learner:
     num_cpus: null           # include_dashboard=null, _node_ip_address=null, and RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=1 (docs/scale.md)
     include_dashboard: false
     _node_ip_address: 127.0.0.1
+  placement: null            # backend=ray: null (each learner wherever Ray puts it) | per group of `groups`, in their
+                             # order, a Ray custom resource name (its learner runs on a node started with
+                             # --resources='{"<name>": 1}') or null (anywhere); the hub then stays on this node
 
 buffer:
   capacity: 1000000          # replay size D
