@@ -9,6 +9,7 @@ from crail_torchrl.learner.crail import (
     step_sizes,
 )
 from crail_torchrl.learner.module_factory import META_PARAMETERS, ModuleFactory
+from crail_torchrl.learner.module_schedule import ModuleChange, ModuleSchedule
 from crail_torchrl.learner.module import ALGORITHMS, LearningModule, NonFiniteLossError
 from crail_torchrl.learner.window_sampler import EpisodeWindowSampler
 from crail_torchrl.learner.wiring import make_mixture
@@ -26,7 +27,9 @@ __all__ = [
     "LearningModule",
     "META_PARAMETERS",
     "MIXING_SOURCES",
+    "ModuleChange",
     "ModuleFactory",
+    "ModuleSchedule",
     "NonFiniteLossError",
     "PAPER_MODULES",
     "SEQUENCE_SAMPLERS",
