@@ -62,7 +62,7 @@ import numpy as np  # noqa: E402
 
 from crail_torchrl.recipe.logs import (  # noqa: E402
     BASELINE_EPISODES, BASELINES_JSON, CONFIG_YAML, EVAL, MASS_SCALE, MIXTURE, MIXTURE_STOCHASTIC, RUN_JSON, WEIGHTS,
-    eval_key, scalar_csv, scalars_dir, weights_key,
+    eval_key, module_changes, scalar_csv, scalars_dir, weights_key,
 )
 
 SUMMARY_COLUMNS = [
@@ -480,6 +480,15 @@ def _mark_mass_change(ax, runs: list[Run]) -> None:
         ax.axvline(frame, color="grey", ls=":", lw=1, label="body mass changed" if i == 0 else None)
 
 
+def _mark_module_changes(ax, runs: list[Run]) -> None:
+    """Vertical lines where the set of modules changed (``logs/module_set.csv``), in one run of the group."""
+    if len(runs) != 1:
+        return  # each seed changes its set at its own frames
+    frames = sorted({frame for frame, *_ in module_changes(runs[0].run_dir)})
+    for i, frame in enumerate(frames):
+        ax.axvline(frame, color="grey", ls="--", lw=0.8, alpha=0.7, label="set of modules changed" if i == 0 else None)
+
+
 def _mark_baselines(ax, runs: list[Run]) -> None:
     """Horizontal lines at the baselines' returns, averaged over the runs that have them."""
     found: dict[str, list[float]] = {}
@@ -626,6 +635,7 @@ def plot_weights(runs: list[Run], out_dir: Path, palette: Palette | None = None,
         note = _band_note(band) if seeds > 1 else "1 seed"
     ax.set_ylim(-0.02, 1.02)
     _mark_mass_change(ax, runs)
+    _mark_module_changes(ax, runs)
     _finish(ax, "mixing weight", f"{label} on {task_id}: mixing weights\n({note})")
     return _save(fig, Path(out_dir) / f"weights_{safe_name(label)}_{safe_name(task_id)}.png", dpi)
 
