@@ -476,7 +476,7 @@ class CRAIL:
             raise ValueError(f"{name!r} is a retired module, kept with its history; give the new one a label of "
                              f"its own ('<algorithm>-<approximator>:<label>').")
 
-    def _arbiter_over(self, actors: list, names: list[str], keep: list[int | None]) -> LearningModule | None:
+    def _arbiter_over(self, actors: list, names: list[str], keep: Sequence[int | None]) -> LearningModule | None:
         """The arbiter over a new set of modules, its critic, target, gap and Adam moments carried over."""
         if self.arbiter is None:
             return None

@@ -120,6 +120,8 @@ class MixtureActor(TensorDictModuleBase):
         torch.Size([4])
     """
 
+    value_offsets: torch.Tensor  # b of Eq. 2, a buffer
+
     def __init__(
         self,
         actors: Sequence[TensorDictModuleBase],

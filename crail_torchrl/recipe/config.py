@@ -364,7 +364,9 @@ def validate_module_options(cfg: DictConfig) -> None:
             raise ValueError(f"agent.schedule.retire_below > 0 changes the set of modules while training, which the "
                              f"collector.workers={cfg.collector.workers} processes would not see (their policy is a "
                              f"copy): set collector.workers=1 or agent.schedule.retire_below=0.")
-        make_schedule(cfg).check_against(names)  # the queue: valid descriptions, names of their own
+        schedule_ = make_schedule(cfg)
+        assert schedule_ is not None
+        schedule_.check_against(names)  # the queue: valid descriptions, names of their own
         names += [module_name(d) for d in schedule.queue]
     unknown = sorted(set(cfg.agent.get("module_options") or {}) - set(names))
     if unknown:
