@@ -13,7 +13,7 @@ experiment:
   weighting: per_decision_self_normalized
   value_loss: target
 seed: 0
-run_dir: runs/protocol/crail_arbiter_gap_b2_HalfCheetah_s0
+run_dir: runs/protocol/crail_arbiter_gap_b2_HalfCheetah-v5_s0
 env:
   task: HalfCheetah-v5
   backend: gymnasium
