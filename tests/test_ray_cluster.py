@@ -16,20 +16,15 @@ from crail_torchrl.learner.async_learners import AsyncLearners, LearnerError, Pl
 from crail_torchrl.learner.checkpoint import load_checkpoint_files
 from crail_torchrl.recipe import loop
 from sockets import listening_addresses
+from test_async_learners import MODULES
+from test_async_learners import TINY as ASYNC_TINY
 
 # under pytest-xdist (make test), the tests that start Ray run one after another in one worker
 pytestmark = pytest.mark.xdist_group("ray")
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOPBACK = {"node_ip_address": "127.0.0.1", "include_dashboard": False}
-MODULES = ["sac_rbf", "dpg_rbf", "reinforce_rbf"]
-TINY = [
-    "experiment=crail", "experiment.modules=[sac-rbf,dpg-rbf,reinforce-rbf]",
-    "collector.frames_per_batch=20", "collector.updates_per_frame=1", "agent.rbf_fit_frames=20",
-    "buffer.batch_size=16", "buffer.capacity=1000", "agent.seq_len=10", "agent.num_sequences=2",
-    "eval.every_frames=100", "eval.episodes=1", "eval.max_episode_steps=10", "checkpoint.every_frames=100",
-    "logger.progress=false", "collector.total_frames=300",
-]
+TINY = [*ASYNC_TINY, "collector.total_frames=300"]  # the asynchronous learners' tiny run, to 300 frames
 # the SAC and DPG learner on the driver's node ("here"), the REINFORCE one on a worker node ("far")
 PLACED = ["learner.mode=async", "learner.backend=ray", "learner.sync_every=2",
           "learner.groups=[[sac_rbf,dpg_rbf],[reinforce_rbf]]", "learner.placement=[here,far]"]
