@@ -30,6 +30,14 @@ MIXING_SOURCES = ("own", "arbiter")
 # the arbiter's defaults (ArbiterLoss): one (256, 256) Q head scoring each module's mean action
 ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "module", "scale": "none",
                     "gap_decay": 0.99}
+def warn_without_explorer(modules: Any, when: str = "") -> None:
+    """Warns when every module is deterministic (DPG or fixed controllers): section 3.2.3 needs one to explore."""
+    if not any(isinstance(m.actor, StochasticActor) for m in modules):
+        warnings.warn(f"every module of this mixture{when} is deterministic (DPG or fixed controllers): the paper "
+                      "(section 3.2.3) needs at least one stochastic module (SAC or REINFORCE) for exploration.",
+                      UserWarning, stacklevel=3)
+
+
 class CRAIL:
     """Trains every module off-policy from shared replay data; acts through their mixture.
 
@@ -227,13 +235,7 @@ class CRAIL:
         learning = [factory.learning(d) for d in modules] + [factory.fixed(n, p) for n, p in (fixed or {}).items()]
         if not learning:
             raise ValueError("CRAIL needs at least one module.")
-        if not any(isinstance(m.actor, StochasticActor) for m in learning):
-            warnings.warn(
-                "every module of this mixture is deterministic (DPG or fixed controllers): the paper (section 3.2.3) "
-                "needs at least one stochastic module (SAC or REINFORCE) for exploration.",
-                UserWarning,
-                stacklevel=2,
-            )
+        warn_without_explorer(learning)
         arbiter = None
         if mixing_source == "arbiter":
             arbiter = factory.arbiter(arbiter_kwargs, [m.actor for m in learning], [m.name for m in learning], beta)
@@ -463,9 +465,7 @@ class CRAIL:
         module = self.retired[name] = self.modules.pop(name)
         self.arbiter = arbiter if arbiter is not None else self.arbiter
         self.bc_policy = self.mixture.as_stepwise()
-        if not any(isinstance(m.actor, StochasticActor) for m in self.modules.values()):
-            warnings.warn(f"after retiring {name!r} no module is stochastic (SAC or REINFORCE): the paper "
-                          "(section 3.2.3) needs one for exploration.", UserWarning, stacklevel=2)
+        warn_without_explorer(self.modules.values(), f" after retiring {name!r}")
         return module
 
     def _check_new_name(self, name: str) -> None:
