@@ -9,11 +9,13 @@ so machine drift hits each alike; the figures are medians.
 
     python bench/arbiter_cost.py --reps 30
     python bench/arbiter_cost.py --reps 30 --variants own arbiter twin samples4 nn400
+    python bench/arbiter_cost.py --reps 30 --variants own arbiter nstep10 nstep50
 
 Target: the default arbiter (one (256, 256) Q, each module's mean action) costs at most 1.3x the
 paper's update. FLOPs are counted at dispatch (``torch.utils.flop_counter`` formulas) for the whole
 update and for the arbiter's own TD step; the rest of the difference is scoring inside the modules'
-updates.
+updates. An n-step arbiter (``nstep<n>``) trains on windows of n stored steps: the time to sample them is
+printed beside the time to sample a transition batch (the loop samples both every update).
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ from statistics import median
 import torch
 
 from crail_torchrl.envs import make_env
-from crail_torchrl.learner import CRAIL, PAPER_MODULES, make_replay_buffers, sample_sequences
+from crail_torchrl.learner import CRAIL, PAPER_MODULES, make_replay_buffers, make_window_buffer, sample_sequences
 
 warnings.filterwarnings("ignore")
 
@@ -41,6 +43,8 @@ VARIANTS = {
     "ensemble5": {"mixing_source": "arbiter", "arbiter_kwargs": {"num_qvalue_nets": 5}},
     "samples4": {"mixing_source": "arbiter", "arbiter_kwargs": {"samples": 4}},
     "nn400": {"mixing_source": "arbiter", "arbiter_kwargs": {"preset": "NN"}},
+    "nstep10": {"mixing_source": "arbiter", "arbiter_kwargs": {"n_steps": 10}},
+    "nstep50": {"mixing_source": "arbiter", "arbiter_kwargs": {"n_steps": 50}},
 }
 
 
@@ -75,20 +79,35 @@ def main() -> None:
     for data in collector:  # the sequences are windows of the same storage
         transitions.extend(data.reshape(-1))
     collector.shutdown()
-    batches = [(transitions.sample(), sample_sequences(sequences)) for _ in range(4)]
-    if any(s is None for _, s in batches):
+    shared = [(transitions.sample(), sample_sequences(sequences)) for _ in range(4)]
+    if any(s is None for _, s in shared):
         raise RuntimeError(f"no sequences after {args.warmup} steps; raise --warmup above T={args.seq_len}.")
-    flops = {k: update_flops(lambda b, c=c: c.update(*b), batches[0]) for k, c in crails.items()}
-    own_step = {k: (update_flops(lambda b, c=c: c.arbiter.update(b[0]), batches[0]) if c.arbiter else 0)
+    window_views = {c.arbiter_window: make_window_buffer(transitions, c.arbiter_window, args.batch)
+                    for c in crails.values() if c.needs("windows")}
+    windows = {n: [sample_sequences(view) for _ in range(4)] for n, view in window_views.items()}
+    batches = {k: [(*b, windows[c.arbiter_window][j] if c.needs("windows") else None) for j, b in enumerate(shared)]
+               for k, c in crails.items()}
+    arbiter_batch = {k: (b[0][2] if c.needs("windows") else b[0][0]) for (k, b), c in zip(batches.items(), crails.values())}
+    flops = {k: update_flops(lambda b, c=c: c.update(*b), batches[k][0]) for k, c in crails.items()}
+    own_step = {k: (update_flops(lambda b, c=c: c.arbiter.update(b.reshape(-1, c.arbiter_window)),
+                                 arbiter_batch[k]) if c.arbiter else 0)
                 for k, c in crails.items()}
-    for c in crails.values():  # untimed
-        c.update(*batches[0])
+    for k, c in crails.items():  # untimed
+        c.update(*batches[k][0])
     times: dict[str, list[float]] = {k: [] for k in crails}
+    sampling: dict[str, list[float]] = {"transitions": [], **{f"windows of {n}": [] for n in window_views}}
     for i in range(args.reps):
         for k, c in crails.items():
             t0 = time.perf_counter()
-            c.update(*batches[i % len(batches)])
+            c.update(*batches[k][i % len(shared)])
             times[k].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        transitions.sample()
+        sampling["transitions"].append(time.perf_counter() - t0)
+        for n, view in window_views.items():
+            t0 = time.perf_counter()
+            sample_sequences(view)
+            sampling[f"windows of {n}"].append(time.perf_counter() - t0)
     peak = matmul_peak_gflops()["256x400x300"]
     base = median(times["own"])
     print(f"six-module update (the paper's modules), batch {args.batch}, T={args.seq_len}, K={args.num_sequences}, "
@@ -100,6 +119,8 @@ def main() -> None:
         achieved = flops[k] / median(t) / 1e9
         print(f"{k:<11}{ms:>12.1f}{median(t) / base:>7.2f}x{flops[k] / 1e9:>8.2f}{own_step[k] / 1e9:>12.3f} GFLOP"
               f"{achieved:>9.0f}{achieved / peak:>9.0%}")
+    for k, t in sampling.items():
+        print(f"sampling {k} of {args.batch}: {median(t) * 1e3:.1f} ms (median)")
 
 
 if __name__ == "__main__":

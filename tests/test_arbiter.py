@@ -111,6 +111,78 @@ def test_target_critic_is_the_bootstrap_and_soft_update_moves_it():
     torch.testing.assert_close(loss.target_value(td), shifted, atol=1e-5, rtol=1e-5)
 
 
+def windows(components, done=(), terminated=(), n=4):
+    """[B, n] windows of consecutive steps: ``components[b][k]`` acted at step k of window b; (b, k) pairs of
+    ``done`` / ``terminated`` end the episode after that step."""
+    g = torch.Generator().manual_seed(2)
+    shape = (len(components), n)
+    term, end = torch.zeros(*shape, 1, dtype=torch.bool), torch.zeros(*shape, 1, dtype=torch.bool)
+    for b, k in terminated:
+        term[b, k] = end[b, k] = True
+    for b, k in done:
+        end[b, k] = True
+    return TensorDict({
+        "observation": torch.randn(*shape, OBS, generator=g), "action": torch.rand(*shape, ACT, generator=g) * 2 - 1,
+        "mixture_component": torch.tensor(components),
+        "next": {"observation": torch.randn(*shape, OBS, generator=g), "reward": torch.randn(*shape, 1, generator=g),
+                 "done": end, "terminated": term},
+    }, list(shape))
+
+
+def n_step_by_hand(td, w, b, bootstrap, beta=1.0):
+    """The n-step targets, a loop over windows and heads: sum_{k<m} gamma^k r_k + gamma^m live V'(x_m)."""
+    B, n = td.shape
+    r, x1 = td["next", "reward"][..., 0], td["next", "observation"]
+    done, term, comp = td["next", "done"][..., 0], td["next", "terminated"][..., 0], td["mixture_component"]
+    heads = 2 if bootstrap == "module" else 1
+    y = torch.zeros(B, heads)
+    for row in range(B):
+        for i in range(heads):
+            m = 1
+            while m < n and not done[row, m - 1] and (bootstrap != "module" or comp[row, m] == i):
+                m += 1
+            ret = sum(GAMMA ** k * r[row, k] for k in range(m))
+            v = by_hand_scores(w, b, x1[row, m - 1:m], w.shape[0])[0]  # [2]: every module at x_m
+            if bootstrap == "module":
+                after = v[i]
+            else:
+                alpha = torch.softmax(beta * v, -1)
+                after = (alpha * v).sum()
+            y[row, i] = ret + GAMMA ** m * (0.0 if term[row, m - 1] else 1.0) * after
+    return y
+
+
+@pytest.mark.parametrize("bootstrap", ["module", "mixture"])
+def test_n_step_target_follows_the_module_that_acted_by_hand(bootstrap):
+    # window 0: module 0 acts throughout; 1: module 1 from step 2; 2: the episode is cut (done, not terminated)
+    # after step 1; 3: it terminates after step 2; 4: module 1 then module 0 alternating
+    comps = [[0, 0, 0, 0], [0, 0, 1, 1], [1, 1, 1, 1], [0, 0, 0, 1], [1, 0, 1, 0]]
+    loss, w, b = arbiter(bootstrap, beta=0.7, n_steps=4)
+    td = windows(comps, done=[(2, 1)], terminated=[(3, 2)])
+    y = loss.target_value(td)
+    torch.testing.assert_close(y, n_step_by_hand(td, w, b, bootstrap, beta=0.7), atol=1e-5, rtol=1e-5)
+    if bootstrap == "module":  # head 0 of window 0 is the 4-step return, head 1 the TD(0) target
+        r = td["next", "reward"][0, :, 0]
+        v4 = by_hand_scores(w, b, td["next", "observation"][0, 3:], 2)[0, 0]
+        torch.testing.assert_close(y[0, 0], sum(GAMMA ** k * r[k] for k in range(4)) + GAMMA ** 4 * v4)
+    out = loss(td)  # Q fitted at each window's first step
+    q = linear(w, b, td["observation"][:, 0], td["action"][:, 0])
+    torch.testing.assert_close(out["loss_arbiter"], ((q - y) ** 2).mean(), atol=1e-5, rtol=1e-5)
+    assert set(td.keys(True)) == set(windows(comps).keys(True))  # nothing written into the batch
+
+
+def test_n_step_head_is_td0_when_its_module_did_not_act_next():
+    """Head 0 of a window where module 1 acts at step 1 gets the TD(0) target of step 0; head 1 the 2-step one."""
+    loss, w, b = arbiter("module", n_steps=3)
+    td = windows([[0, 1, 0]], n=3)
+    td0, _, _ = arbiter("module")
+    y, first = loss.target_value(td), td0.target_value(td[:, 0])
+    torch.testing.assert_close(y[:, 0], first[:, 0])
+    r, x1 = td["next", "reward"][0, :, 0], td["next", "observation"][0]
+    two = r[0] + GAMMA * r[1] + GAMMA ** 2 * by_hand_scores(w, b, x1[1:2], 2)[0, 1]
+    torch.testing.assert_close(y[0, 1], two, atol=1e-5, rtol=1e-5)
+
+
 def test_twin_nets_take_the_minimum():
     loss, w, b = arbiter("module", num_qvalue_nets=2)
     with torch.no_grad():  # net 0 as LinearQ, net 1 shifted by +1 on output 0 and -1 on output 1
@@ -177,6 +249,13 @@ def test_bad_inputs_are_named():
         ArbiterLoss(q, actors, bootstrap="max", samples=-1)
     with pytest.raises(ValueError, match=r"gap_decay must be in \[0, 1\), got 1.0"):
         ArbiterLoss(q, actors, bootstrap="max", gap_decay=1.0)
+    with pytest.raises(ValueError, match="n_steps must be an integer >= 1, got 0"):
+        ArbiterLoss(q, actors, bootstrap="max", n_steps=0)
+    with pytest.raises(ValueError, match="n_steps > 1 .* bootstrap='max'"):
+        ArbiterLoss(q, actors, bootstrap="max", n_steps=3)
+    windowed, _, _ = arbiter("module", n_steps=3)
+    with pytest.raises(ValueError, match=r"windows of shape \[B, 3\].*got a batch of shape \[5\]"):
+        windowed(batch())
     with pytest.raises(TypeError, match="module 'linear'.*dist_params"):
         ArbiterLoss(q, [actors[0], nn.Linear(2, 2)], bootstrap="max", names=["cpg", "linear"])
     loss = ArbiterLoss(q, actors, bootstrap="max")

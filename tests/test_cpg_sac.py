@@ -70,3 +70,58 @@ def test_stored_densities_of_the_priors_actions_are_the_mixtures_at_those_states
     torch.testing.assert_close(steps["action_log_prob"].double(), by_hand, rtol=1e-4, atol=1e-4)
     # the prior's own density at its action is the one the stored choice acted with
     torch.testing.assert_close(steps["selected_log_prob"].double(), densities[:, prior].log(), rtol=1e-4, atol=1e-4)
+
+
+def test_n_step_arbiter_trains_on_windows_of_the_real_buffer():
+    """The arbiter's windows (make_window_buffer over the run's storage) are consecutive steps of one trajectory,
+    and CRAIL.update trains the arbiter on them."""
+    from crail_torchrl.learner import make_replay_buffers, make_window_buffer, sample_sequences
+
+    torch.manual_seed(0)
+    env = make_env("HalfCheetah-v5", seed=0, max_episode_steps=25)
+    crail = CRAIL.build(["sac2-nn256"], env.observation_spec["observation"].shape[-1], env.full_action_spec["action"],
+                        fixed={"cpg": halfcheetah_cpg(exploration_scale=0.1)}, mixing_source="arbiter", hold_steps=5,
+                        arbiter_kwargs={"n_steps": 5, "preset": "BASE"})
+    assert crail.needs("windows") and crail.arbiter_data == "windows" and crail.arbiter_window == 5
+    env.append_transform(crail.mixture.make_tensordict_primer())
+    collector = Collector(env, crail.mixture, frames_per_batch=30, total_frames=60)
+    transitions, _ = make_replay_buffers(1000, 16, 2, 10)
+    windows = make_window_buffer(transitions, 5, 8)
+    assert sample_sequences(windows) is None  # nothing stored yet
+    for batch in collector:
+        transitions.extend(batch.reshape(-1))
+    collector.shutdown()
+    sample = sample_sequences(windows).reshape(8, 5)
+    ids, done = sample["collector", "traj_ids"], sample["next", "done"].squeeze(-1)
+    same_episode = torch.cat([torch.ones(8, 1, dtype=torch.bool), ~done[:, :-1].cumsum(1).bool()], 1)
+    assert (ids == ids[:, :1])[same_episode].all()  # one trajectory up to its first done
+    follows = same_episode[:, 1:]
+    torch.testing.assert_close(sample["observation"][:, 1:][follows], sample["next", "observation"][:, :-1][follows])
+    before = [p.detach().clone() for p in crail.arbiter.loss.qvalue_network_params.values(True, True)]
+    out = crail.update(transitions.sample(), None, sample_sequences(windows))
+    assert torch.isfinite(out["arbiter"]["loss_arbiter"])
+    after = list(crail.arbiter.loss.qvalue_network_params.values(True, True))
+    assert any(not torch.equal(a, b) for a, b in zip(after, before))
+    with pytest.raises(ValueError, match=r"windows must be \[B, 5\] or a flat batch of B \* 5 steps.*\(7,\)"):
+        crail.update(None, None, transitions.sample(7))
+
+
+def test_cpg_sac_recipe_with_an_n_step_arbiter(tmp_path):
+    with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[
+            f"run_dir={tmp_path}", *TINY, "collector.updates_per_frame=0.25", "experiment=cpg_sac",
+            "agent.mixing_source=arbiter", "agent.hold_steps=5", "agent.arbiter.n_steps=5"])
+    result = recipe.run(cfg)
+    assert result["frames"] == 40
+    logged = sorted(p.name for p in (tmp_path / "logs" / "scalars" / "loss").rglob("*.csv") if "arbiter" in str(p))
+    assert logged, "the arbiter logged no loss"
+
+
+def test_n_step_arbiter_with_max_bootstrap_is_refused_before_anything_is_written(tmp_path):
+    with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[f"run_dir={tmp_path / 'run'}", *TINY, "experiment=cpg_sac",
+                                           "agent.mixing_source=arbiter", "agent.arbiter.n_steps=3",
+                                           "agent.arbiter.bootstrap=max"])
+    with pytest.raises(ValueError, match="agent.arbiter.n_steps=3 .* bootstrap=max"):
+        recipe.run(cfg)
+    assert not (tmp_path / "run").exists()

@@ -3,7 +3,8 @@ loop, or asynchronously: :class:`AsyncLearners`)."""
 from crail_torchrl.learner.acting import ActingPolicy
 from crail_torchrl.learner.async_learners import VERSION_KEY, AsyncLearners, LearnerError
 from crail_torchrl.learner.calibration import calibrate_values, returns_to_go, tail_horizon
-from crail_torchrl.learner.buffers import SEQUENCE_SAMPLERS, CheckedReplayBuffer, make_replay_buffers, sample_sequences
+from crail_torchrl.learner.buffers import (SEQUENCE_SAMPLERS, CheckedReplayBuffer, make_replay_buffers, make_window_buffer,
+                                          sample_sequences)
 from crail_torchrl.learner.crail import (
     ARBITER_DEFAULTS, CRAIL, DEFAULT_LR, MIXING_SOURCES, PAPER_MODULES, grad_clips, module_name, parse_module, step_size,
     step_sizes,
@@ -38,6 +39,7 @@ __all__ = [
     "grad_clips",
     "make_mixture",
     "make_replay_buffers",
+    "make_window_buffer",
     "module_name",
     "parse_module",
     "returns_to_go",

@@ -11,7 +11,7 @@ from torchrl.data.replay_buffers import RandomSampler, SliceSampler
 from crail_torchrl.learner.window_sampler import EpisodeWindowSampler
 from crail_torchrl.utils import check_finite
 
-__all__ = ["CheckedReplayBuffer", "SEQUENCE_SAMPLERS", "make_replay_buffers", "sample_sequences"]
+__all__ = ["CheckedReplayBuffer", "SEQUENCE_SAMPLERS", "make_replay_buffers", "make_window_buffer", "sample_sequences"]
 
 
 SEQUENCE_SAMPLERS = ("slice", "window")
@@ -114,6 +114,38 @@ def make_replay_buffers(
         sampler = EpisodeWindowSampler(seq_len, traj_key=traj_key, num_envs=num_envs, steps_per_env=steps_per_env)
     sequences = CheckedReplayBuffer(storage=storage, sampler=sampler, batch_size=num_sequences * seq_len)
     return transitions, sequences
+
+
+def make_window_buffer(
+    transitions: TensorDictReplayBuffer,
+    window_len: int,
+    windows: int,
+    *,
+    traj_key: NestedKey = ("collector", "traj_ids"),
+    num_envs: int = 1,
+    steps_per_env: int | None = None,
+) -> CheckedReplayBuffer:
+    """A third view of ``transitions``' storage: ``windows`` windows of ``window_len`` consecutive steps per
+    sample (``EpisodeWindowSampler``, flat ``windows * window_len``), for an n-step target such as the arbiter's
+    (``ArbiterLoss(n_steps=window_len)``, ``CRAIL.update(windows=...)``). ``num_envs`` and ``steps_per_env`` as
+    in :func:`make_replay_buffers`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from crail_torchrl.learner import make_replay_buffers, make_window_buffer, sample_sequences
+        >>> transitions, _ = make_replay_buffers(100, 8, 2, 5)
+        >>> windows = make_window_buffer(transitions, 4, 3)
+        >>> _ = transitions.extend(TensorDict({"x": torch.arange(20.), ("collector", "traj_ids"): torch.zeros(20, dtype=torch.long),
+        ...                                    ("next", "done"): torch.zeros(20, 1, dtype=torch.bool)}, [20]))
+        >>> sample_sequences(windows).reshape(3, 4)["x"].diff(dim=-1).eq(1).all().item()
+        True
+    """
+    for name, value in (("window_len", window_len), ("windows", windows)):
+        if int(value) < 1:
+            raise ValueError(f"{name} must be >= 1, got {value!r}.")
+    sampler = EpisodeWindowSampler(window_len, traj_key=traj_key, num_envs=num_envs, steps_per_env=steps_per_env)
+    return CheckedReplayBuffer(storage=transitions.storage, sampler=sampler, batch_size=windows * window_len)
 
 
 def sample_sequences(sequences: TensorDictReplayBuffer) -> TensorDictBase | None:

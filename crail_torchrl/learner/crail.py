@@ -29,7 +29,7 @@ PAPER_MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "rein
 MIXING_SOURCES = ("own", "arbiter")
 # the arbiter's defaults (ArbiterLoss): one (256, 256) Q head scoring each module's mean action
 ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "module", "scale": "none",
-                    "gap_decay": 0.99}
+                    "gap_decay": 0.99, "n_steps": 1}
 def warn_without_explorer(modules: Any, when: str = "") -> None:
     """Warns when every module is deterministic (DPG or fixed controllers): section 3.2.3 needs one to explore."""
     if not any(isinstance(m.actor, StochasticActor) for m in modules):
@@ -168,7 +168,8 @@ class CRAIL:
                 action, :class:`~crail_torchrl.objectives.ArbiterLoss`; docs/learner.md).
             arbiter_kwargs (mapping): the arbiter's options over ``ARBITER_DEFAULTS``:
                 ``preset`` (its Q network), ``num_qvalue_nets``, ``samples``, ``bootstrap``,
-                ``scale``, ``gap_decay``; its step size is ``lr["arbiter"]``.
+                ``scale``, ``gap_decay``, ``n_steps`` (> 1: it trains on windows of that many
+                steps, :meth:`update`'s ``windows``); its step size is ``lr["arbiter"]``.
             reinforce_kwargs (mapping): extra ``ISReinforceLoss`` arguments
                 (``weighting``, ``truncation``, ``baseline``).
             max_grad_norm (float or mapping, optional): gradient-norm clipping: one
@@ -266,8 +267,22 @@ class CRAIL:
                 m.loss.bc_coef = value
 
     def needs(self, data: str) -> bool:
-        """Whether any module (or the arbiter) trains on ``"transitions"`` or ``"sequences"``."""
-        return any(m.data == data for m in self.modules.values()) or (self.arbiter is not None and data == "transitions")
+        """Whether any module (or the arbiter) trains on ``"transitions"``, ``"sequences"`` or ``"windows"`` (the
+        arbiter's n-step windows, :meth:`arbiter_window`)."""
+        return any(m.data == data for m in self.modules.values()) or (self.arbiter is not None and data == self.arbiter_data)
+
+    @property
+    def arbiter_data(self) -> str | None:
+        """What the arbiter trains on: ``"transitions"`` (TD(0)), ``"windows"`` (``n_steps > 1``), or ``None``."""
+        if self.arbiter is None:
+            return None
+        return "windows" if self.arbiter_window > 1 else "transitions"
+
+    @property
+    def arbiter_window(self) -> int:
+        """Steps per window of the arbiter's batches (its ``n_steps``; 1 without an arbiter): sample them with
+        ``EpisodeWindowSampler(crail.arbiter_window)`` (``make_window_buffer``)."""
+        return 1 if self.arbiter is None else int(self.arbiter.loss.n_steps)
 
     @property
     def has_rbf(self) -> bool:
@@ -306,9 +321,11 @@ class CRAIL:
         return module.update(batch)
 
     def update(
-        self, transitions: TensorDictBase | None = None, sequences: TensorDictBase | None = None
+        self, transitions: TensorDictBase | None = None, sequences: TensorDictBase | None = None,
+        windows: TensorDictBase | None = None,
     ) -> dict[str, TensorDictBase]:
-        """Trains every module once: transitions for SAC/DPG, sequences for REINFORCE and fixed V.
+        """Trains every module once: transitions for SAC/DPG, sequences for REINFORCE and fixed V, and the arbiter
+        on transitions, or on ``windows`` (``[B, n]`` or a flat batch of B * n steps) when its ``n_steps`` is n > 1.
 
         A module whose data is not given is left out (for example REINFORCE
         before the buffer holds a sequence of length T).
@@ -322,8 +339,11 @@ class CRAIL:
             batch = transitions if module.data == "transitions" else sequences
             if batch is not None:
                 out[name] = self.update_module(name, batch)
-        if self.arbiter is not None and transitions is not None:  # after the modules: it scores their new actions
-            out["arbiter"] = self.arbiter.update(transitions)
+        arbiter_batch = transitions if self.arbiter_data == "transitions" else windows
+        if self.arbiter is not None and arbiter_batch is not None:  # after the modules: it scores their new actions
+            if arbiter_batch is windows:
+                arbiter_batch = self._as_windows(windows)
+            out["arbiter"] = self.arbiter.update(arbiter_batch)
         return out
 
     @overload
@@ -382,6 +402,15 @@ class CRAIL:
         if log_prob is None:
             raise KeyError(f"the BC policy {type(policy).__name__} wrote no 'action_log_prob'.")
         return action, log_prob
+
+    def _as_windows(self, batch: TensorDictBase) -> TensorDictBase:
+        n = self.arbiter_window
+        if batch.ndim == 2 and batch.shape[-1] == n:
+            return batch
+        if batch.ndim != 1 or batch.numel() % n:
+            raise ValueError(f"the arbiter's windows must be [B, {n}] or a flat batch of B * {n} steps (its n_steps), "
+                             f"got {tuple(batch.shape)}.")
+        return batch.reshape(-1, n)
 
     def _as_sequences(self, batch: TensorDictBase) -> TensorDictBase:
         if batch.ndim == 2:

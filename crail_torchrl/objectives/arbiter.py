@@ -14,7 +14,16 @@ Q is trained off-policy on the shared buffer with a TD target that follows the m
     y = r + gamma (1 - terminated) max_i V_i'(x')                 (bootstrap="max", as IBRL)
     y_i = r + gamma (1 - terminated) V_i'(x'), one head Q_i each  (bootstrap="module")
 
-with V_i' scored by the target critic and alpha(x') the mixture's own weights. Under "mixture",
+with V_i' scored by the target critic and alpha(x') the mixture's own weights. With ``n_steps = n > 1`` the
+arbiter trains on windows of n stored steps and bootstraps after the steps its target policy took:
+
+    y_i = sum_{k<m_i} gamma^k r_k + gamma^{m_i} (1 - terminated) V_i'(x_{m_i})                 (n-step)
+
+with m_i the steps from the window's start up to (at most n) while module i acted (``"module"``: the
+stored ``mixture_component``; step 0 counts whatever acted, since Q(x, u) conditions on it) and the
+episode went on, and ``m = n`` up to the episode's end under ``"mixture"`` (every stored step is the
+mixture's). A module held for many steps (``MixtureActor(hold_steps=k)``) is then valued from its
+own returns over up to n steps instead of n bootstraps. Under "mixture",
 Q(x, u) is the value of acting with u and following pi_bar after, and a softmax over it is an
 improvement step on pi_bar; its gaps between modules are one step's advantages. Under "module",
 the critic has one output per module and head i evaluates module i's own policy (TD(0) with module
@@ -60,7 +69,9 @@ class ArbiterLoss(LossModule):
       of the absolute gap (``scale="gap"``), so that ``beta`` is free of the reward scale.
     - **Training** (``forward``): the TD(0) error of Q at the stored ``(x, u)`` against the target of
       ``bootstrap`` (module docstring), the target critic's parameters updated by torchrl's
-      ``SoftUpdate``; ``loss_arbiter`` is the mean squared error (``loss_function``).
+      ``SoftUpdate``; ``loss_arbiter`` is the mean squared error (``loss_function``). With ``n_steps > 1`` the
+      batch is ``[B, n_steps]`` windows of consecutive stored steps (``EpisodeWindowSampler(n_steps)``), Q is
+      fitted at each window's first step and the target is the n-step one of the module docstring.
 
     The loss reads its batch and writes nothing into it.
 
@@ -78,6 +89,8 @@ class ArbiterLoss(LossModule):
         bootstrap (str): ``"module"``, ``"mixture"`` or ``"max"``. Defaults to ``"module"``.
         scale (str): ``"none"`` or ``"gap"``. Defaults to ``"none"``.
         gap_decay (float): the running gap's smoothing per update, in [0, 1). Defaults to 0.99.
+        n_steps (int): steps of the TD target (1: TD(0) on transitions; n > 1: the n-step target of the
+            module docstring on ``[B, n]`` windows; ``"module"`` and ``"mixture"`` only). Defaults to 1.
         loss_function (str): torchrl's ``distance_loss`` name. Defaults to ``"l2"``.
         names (sequence of str, optional): module names, for error messages.
 
@@ -108,11 +121,16 @@ class ArbiterLoss(LossModule):
             action (NestedKey): the stored action u. Defaults to ``"action"``.
             reward (NestedKey): under ``"next"``. Defaults to ``"reward"``.
             terminated (NestedKey): under ``"next"``; no bootstrap where set. Defaults to ``"terminated"``.
+            done (NestedKey): under ``"next"``; an n-step return stops at it. Defaults to ``"done"``.
+            component (NestedKey): the index of the module that acted at a step (``MixtureActor``'s
+                ``component_key``); read by n-step targets under ``"module"``. Defaults to ``"mixture_component"``.
         """
 
         action: NestedKey = "action"
         reward: NestedKey = "reward"
         terminated: NestedKey = "terminated"
+        done: NestedKey = "done"
+        component: NestedKey = "mixture_component"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -133,6 +151,7 @@ class ArbiterLoss(LossModule):
         bootstrap: str = "module",
         scale: str = "none",
         gap_decay: float = 0.99,
+        n_steps: int = 1,
         loss_function: str = "l2",
         names: Sequence[str] | None = None,
     ) -> None:
@@ -151,14 +170,19 @@ class ArbiterLoss(LossModule):
             raise ValueError(f"Unknown arbiter bootstrap {bootstrap!r}; valid: {list(ARBITER_BOOTSTRAPS)}.")
         if scale not in ARBITER_SCALES:
             raise ValueError(f"Unknown arbiter scale {scale!r}; valid: {list(ARBITER_SCALES)}.")
-        for key, value, least in (("num_qvalue_nets", num_qvalue_nets, 1), ("samples", samples, 0)):
+        for key, value, least in (("num_qvalue_nets", num_qvalue_nets, 1), ("samples", samples, 0), ("n_steps", n_steps, 1)):
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ValueError(f"arbiter {key} must be an integer >= {least}, got {value!r}.")
+        if n_steps > 1 and bootstrap == "max":
+            raise ValueError("arbiter n_steps > 1 follows the policy that acted (bootstrap='module': each module on its "
+                             "own steps; 'mixture': every step), but bootstrap='max' evaluates a greedy policy no stored "
+                             "step followed; use n_steps=1 with 'max'.")
         if not (isinstance(gap_decay, (int, float)) and 0 <= gap_decay < 1):
             raise ValueError(f"arbiter gap_decay must be in [0, 1), got {gap_decay!r}.")
         self.beta = check_coef("beta", beta)
         self.num_qvalue_nets, self.samples, self.bootstrap, self.scale = num_qvalue_nets, samples, bootstrap, scale
         self.gap_decay, self.loss_function, self.names = float(gap_decay), loss_function, names
+        self.n_steps = n_steps
         # the actors belong to their modules: registered here, their parameters would join this loss's
         # optimiser; a reference, not a submodule (compat.py)
         set_unregistered(self, "_actors", actors)
@@ -262,23 +286,39 @@ class ArbiterLoss(LossModule):
         """The scored actions ``[M, S, *batch, d]`` (S = max(samples, 1)), from the modules' ``(loc, scale)``
         (``[M, *batch, d]``, computed when not given)."""
         if locs is None or scales is None:
-            params = [a.dist_params(tensordict) for a in self.actors]
-            locs = torch.stack([p[0] for p in params])
-            scales = torch.stack([torch.as_tensor(p[1], dtype=p[0].dtype, device=p[0].device).expand_as(p[0])
-                                  for p in params])
+            locs, scales = self._dist_params([tensordict] * len(self.actors))
         if not self.samples:
             return torch.tanh(locs).unsqueeze(1)
         eps = self.noise.reshape(1, self.samples, *([1] * (locs.ndim - 2)), -1)
         return torch.tanh(locs.unsqueeze(1) + scales.unsqueeze(1) * eps)
 
+    def _dist_params(self, states: Sequence[TensorDictBase]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Module i's ``(loc, scale)`` at ``states[i]``, stacked: ``[M, *batch, d]`` each."""
+        params = [a.dist_params(td) for a, td in zip(self.actors, states)]
+        locs = torch.stack([p[0] for p in params])
+        scales = torch.stack([torch.as_tensor(p[1], dtype=p[0].dtype, device=p[0].device).expand_as(p[0])
+                              for p in params])
+        return locs, scales
+
+    def _by_module(self, q: torch.Tensor) -> torch.Tensor:
+        """``[M, S, *B, K]`` Q values of the modules' actions -> their scores ``[*B, M]`` (module i by output i
+        under ``bootstrap="module"``; the mean over the S draws)."""
+        if self.bootstrap == "module":
+            index = torch.arange(q.shape[0], device=q.device).reshape(-1, *([1] * (q.ndim - 1)))
+            q = q.gather(-1, index.expand(*q.shape[:-1], 1))
+        return q.squeeze(-1).mean(1).movedim(0, -1)
+
     def _scores(self, params: TensorDictBase, tensordict: TensorDictBase, locs: torch.Tensor | None,
                 scales: torch.Tensor | None) -> torch.Tensor:
         actions = self.actions(tensordict, locs, scales)  # [M, S, *B, d]
-        q = self._q(params, tensordict.get("observation"), actions).min(0).values  # [M, S, *B, K]
-        if self.bootstrap == "module":  # module i by output i
-            index = torch.arange(q.shape[0], device=q.device).reshape(-1, *([1] * (q.ndim - 1)))
-            q = q.gather(-1, index.expand(*q.shape[:-1], 1))
-        return q.squeeze(-1).mean(1).movedim(0, -1)  # [*B, M]
+        return self._by_module(self._q(params, tensordict.get("observation"), actions).min(0).values)  # [*B, M]
+
+    def _scores_each(self, params: TensorDictBase, states: Sequence[TensorDictBase]) -> torch.Tensor:
+        """Module i scored at its own ``states[i]`` (each of batch ``[B]``): ``[B, M]``."""
+        locs, scales = self._dist_params(states)
+        observation = torch.stack([td.get("observation") for td in states]).unsqueeze(1)  # [M, 1, B, o]
+        q = self._q(params, observation, self.actions(states[0], locs, scales)).min(0).values  # [M, S, B, K]
+        return self._by_module(q)
 
     @torch.no_grad()
     def module_values(self, tensordict: TensorDictBase, locs: torch.Tensor | None = None,
@@ -300,29 +340,67 @@ class ArbiterLoss(LossModule):
         return self.normalize(self.module_values(tensordict, locs, scales))
 
     # ----------------------------------------------------------------------- training
-    @torch.no_grad()
-    def target_value(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``y`` of the module docstring at every transition of ``tensordict``: ``[*batch, 1]``, or
-        ``[*batch, M]`` (one per module) under ``bootstrap="module"``."""
-        if self.gamma is None:
-            raise RuntimeError("call arbiter.make_value_estimator(gamma=...) before training it.")
-        nxt = tensordict.get("next")
+    def _bootstrap(self, nxt: TensorDictBase) -> torch.Tensor:
+        """The value followed after x' = ``nxt``: ``[*B, M]`` (``"module"``: V_i'(x') each) or ``[*B, 1]``."""
         target = self._scores(self.target_qvalue_network_params, nxt, None, None)  # V_i'(x'), [*B, M]
         if self.bootstrap == "module":  # each head follows its own module
-            next_value = target
-        elif self.bootstrap == "max":
-            next_value = target.max(-1, keepdim=True).values
-        else:  # the mixture's own weights at x' (online critic, as the mixture acts)
-            weights = torch.softmax(self.beta * self.mixing_values(nxt), -1)
-            next_value = (weights * target).sum(-1, keepdim=True)
+            return target
+        if self.bootstrap == "max":
+            return target.max(-1, keepdim=True).values
+        # the mixture's own weights at x' (online critic, as the mixture acts)
+        weights = torch.softmax(self.beta * self.mixing_values(nxt), -1)
+        return (weights * target).sum(-1, keepdim=True)
+
+    @torch.no_grad()
+    def target_value(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``y`` of the module docstring at every transition of ``tensordict`` (at every window's first step with
+        ``n_steps > 1``): ``[*batch, 1]``, or ``[*batch, M]`` (one per module) under ``bootstrap="module"``."""
+        if self.gamma is None:
+            raise RuntimeError("call arbiter.make_value_estimator(gamma=...) before training it.")
+        if self.n_steps > 1:
+            return self._n_step_target(self._check_windows(tensordict))
+        nxt = tensordict.get("next")
+        next_value = self._bootstrap(nxt)
         keys = self.tensor_keys
         shape = (*next_value.shape[:-1], 1)
         reward = nxt.get(keys.reward).reshape(shape).to(next_value.dtype).expand_as(next_value)
         terminated = nxt.get(keys.terminated).reshape(shape).expand_as(next_value)
         return td0_return_estimate(self.gamma, next_value, reward, terminated)
 
+    def _check_windows(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims != 2 or tensordict.shape[-1] != self.n_steps:
+            raise ValueError(f"n_steps={self.n_steps}: the arbiter trains on windows of shape [B, {self.n_steps}] of "
+                             f"consecutive steps (EpisodeWindowSampler({self.n_steps}), reshaped), got a batch of shape "
+                             f"{list(tensordict.shape)}.")
+        return tensordict
+
+    def _n_step_target(self, windows: TensorDictBase) -> torch.Tensor:
+        """The n-step target of the module docstring at each window's first step, ``[B, M]`` or ``[B, 1]``."""
+        keys, gamma = self.tensor_keys, float(self.gamma)  # type: ignore[arg-type]
+        nxt = windows.get("next")
+        (batch, n), device = windows.shape, windows.device
+        reward = nxt.get(keys.reward).reshape(batch, n).float()
+        terminated = nxt.get(keys.terminated).reshape(batch, n).float()
+        went_on = ~nxt.get(keys.done).reshape(batch, n)[:, :-1, None]  # step k >= 1 is in the episode of step 0
+        if self.bootstrap == "module":  # step k >= 1 is module i's return while module i acted
+            acted = windows.get(keys.component).reshape(batch, n)[:, 1:, None]
+            went_on = went_on & (acted == torch.arange(len(self.actors), device=device))
+        steps = 1 + went_on.long().cumprod(1).sum(1)  # m_i in 1..n, [B, K]
+        discount = gamma ** torch.arange(n, device=device, dtype=reward.dtype)
+        returns = (reward * discount).cumsum(1).gather(1, steps - 1)  # sum_{k<m} gamma^k r_k
+        live = 1.0 - terminated.gather(1, steps - 1)
+        rows = torch.arange(batch, device=device)
+        if self.bootstrap == "module":  # head i after module i's own steps
+            after = self._scores_each(self.target_qvalue_network_params,
+                                      [nxt[rows, steps[:, i] - 1] for i in range(len(self.actors))])
+        else:
+            after = self._bootstrap(nxt[rows, steps[:, 0] - 1])
+        return returns + gamma ** steps.to(reward.dtype) * live * after
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         target = self.target_value(tensordict)
+        if self.n_steps > 1:  # Q is fitted at each window's first step
+            tensordict = tensordict[:, 0]
         pred = self._q(self.qvalue_network_params, tensordict.get("observation"), tensordict.get(self.tensor_keys.action))
         loss = distance_loss(pred, target.expand_as(pred), self.loss_function).mean()  # every net, every output
         with torch.no_grad():

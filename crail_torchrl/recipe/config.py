@@ -244,6 +244,7 @@ SCHEMA: dict[str, Check] = {
     "agent.arbiter.bootstrap": choice(ARBITER_BOOTSTRAPS),
     "agent.arbiter.scale": choice(ARBITER_SCALES),
     "agent.arbiter.gap_decay": number(0.0, below=1.0),
+    "agent.arbiter.n_steps": integer(1),
     "agent.calibrate.every_frames": integer(0),
     "agent.calibrate.episodes": integer(1),
     "agent.weighting": choice(WEIGHTINGS, "weightings"),
@@ -424,6 +425,11 @@ def validate_calibration(cfg: DictConfig) -> None:
     if cfg.agent.mixing_source == "arbiter" and every:
         raise ValueError("agent.calibrate.every_frames > 0 corrects each module's own V_i, but agent.mixing_source=arbiter "
                          "scores every module with one critic: set agent.calibrate.every_frames=0 or agent.mixing_source=own.")
+    arbiter = cfg.agent.arbiter
+    if cfg.agent.mixing_source == "arbiter" and arbiter.n_steps > 1 and arbiter.bootstrap == "max":
+        raise ValueError(f"agent.arbiter.n_steps={arbiter.n_steps} follows the policy that acted (agent.arbiter.bootstrap="
+                         "module or mixture), but bootstrap=max evaluates a greedy policy no stored step followed: set "
+                         "agent.arbiter.n_steps=1 or agent.arbiter.bootstrap=module.")
     if cfg.agent.mixing_source == "arbiter" and cfg.learner.mode == "async":
         raise ValueError("agent.mixing_source=arbiter needs learner.mode=sync: the arbiter trains in the learner's loop, "
                          "beside every module; set learner.mode=sync or agent.mixing_source=own.")

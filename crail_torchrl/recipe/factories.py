@@ -17,7 +17,7 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import ExplorationType
 
 from crail_torchrl.envs import make_env, resolve_task
-from crail_torchrl.learner import CRAIL, make_replay_buffers
+from crail_torchrl.learner import CRAIL, make_replay_buffers, make_window_buffer
 from crail_torchrl.learner.async_learners import AsyncLearners
 from crail_torchrl.modules import UniformRandomPolicy
 from crail_torchrl.modules.cpg_params import cpg_policy_from_params, env_control_dt, halfcheetah_cpg
@@ -26,7 +26,7 @@ from crail_torchrl.recipe.config import episode_steps, learner_groups, module_ap
 
 __all__ = [
     "build", "env_makers", "make_collect_env", "make_collector", "make_fixed_controllers", "make_learners",
-    "replay_factory", "set_torch_options",
+    "replay_factory", "set_torch_options", "storage_layout", "window_buffer",
 ]
 
 
@@ -120,17 +120,34 @@ def build(cfg: DictConfig) -> tuple[Any, Any, CRAIL, Any, Any]:
 
 
 # ----------------------------------------------------------------------------- data
+def storage_layout(cfg: DictConfig, crail: CRAIL) -> tuple[int, int]:
+    """``(num_envs, steps_per_env)`` of the stored batches, as the window samplers read them: with several envs
+    or workers each collector batch [envs, steps] is stored env after env, and a window follows one env (only
+    windowed views need it: ``(1, frames_per_batch)`` when ``crail`` trains on none)."""
+    windowed = crail.needs("sequences") or crail.needs("windows")
+    num_envs = cfg.collector.get("num_envs", 1) * cfg.collector.get("workers", 1) if windowed else 1
+    return num_envs, cfg.collector.frames_per_batch // num_envs
+
+
 def replay_factory(cfg: DictConfig, crail: CRAIL) -> functools.partial:
     """Builds the two views of the replay storage (``make_replay_buffers``): the run's, and a Ray replay host's.
-    With several envs or workers, each collector batch [envs, steps] is stored env after env, and the sequences
-    of ``crail``'s sequence modules follow one env."""
+    The sequences of ``crail``'s sequence modules follow one env (``storage_layout``)."""
     agent = cfg.agent
-    num_envs = cfg.collector.get("num_envs", 1) * cfg.collector.get("workers", 1) if crail.needs("sequences") else 1
+    num_envs, steps_per_env = storage_layout(cfg, crail)
     return functools.partial(
         make_replay_buffers, cfg.buffer.capacity, cfg.buffer.batch_size, agent.num_sequences, agent.seq_len,
-        sequence_sampler=agent.sequence_sampler, device=cfg.device, num_envs=num_envs,
-        steps_per_env=cfg.collector.frames_per_batch // num_envs,
+        sequence_sampler=agent.sequence_sampler, device=cfg.device, num_envs=num_envs, steps_per_env=steps_per_env,
     )
+
+
+def window_buffer(cfg: DictConfig, crail: CRAIL, transitions: Any) -> Any:
+    """The arbiter's n-step windows over ``transitions``' storage (``make_window_buffer``: ``buffer.batch_size``
+    windows of ``agent.arbiter.n_steps`` steps), or ``None`` when ``crail`` trains on none."""
+    if not crail.needs("windows"):
+        return None
+    num_envs, steps_per_env = storage_layout(cfg, crail)
+    return make_window_buffer(transitions, crail.arbiter_window, cfg.buffer.batch_size, num_envs=num_envs,
+                              steps_per_env=steps_per_env)
 
 
 def make_collector(cfg: DictConfig, env: Any, policy: Any, frames: int, worker_envs: list | None = None) -> Any:

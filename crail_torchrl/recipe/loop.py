@@ -35,7 +35,7 @@ from crail_torchrl.learner.run_lock import hold_run_folder
 from crail_torchrl.modules import UniformRandomPolicy
 from crail_torchrl.recipe.config import episode_steps, make_schedule, mass_change_frame, out_of_time
 from crail_torchrl.recipe.evaluation import evaluate_all, final_weights, log_evaluation, make_eval_videos, run_baselines
-from crail_torchrl.recipe.factories import build, env_makers, make_collector, make_learners, set_torch_options
+from crail_torchrl.recipe.factories import build, env_makers, make_collector, make_learners, set_torch_options, window_buffer
 from crail_torchrl.recipe.logs import (
     CALIBRATION_FRAMES, CHECKPOINT, EPISODE_RETURN, FIGURES, FPS, LOGS, MASS_SCALE, MIXTURE, MIXTURE_STOCHASTIC, SECONDS,
     RunLogger, calibration_key, learner_version_key, log_module_change, loss_key, mixing_value_key, scalars_dir,
@@ -68,6 +68,7 @@ class Training:
         torch.manual_seed(cfg.seed)
         warnings.filterwarnings("ignore", category=DeprecationWarning, module="torchrl|tensordict")  # theirs, not ours
         self.env, self.eval_env, self.crail, self.transitions, self.sequences = build(cfg)
+        self.windows = window_buffer(cfg, self.crail, self.transitions)  # the arbiter's n-step windows, or None
         self.modules = list(self.crail.modules)
         meta = {"label": cfg.experiment.name, "experiment": cfg.experiment.name, "task": cfg.env.task,
                 "task_id": self.env.task_id, "backend": cfg.env.backend, "seed": cfg.seed, "modules": self.modules}
@@ -214,7 +215,9 @@ class Training:
             while self.update_budget >= 1:
                 self.update_budget -= 1
                 seq = sample_sequences(self.sequences) if self.crail.needs("sequences") else None
-                out = self.crail.update(self.transitions.sample() if self.crail.needs("transitions") else None, seq)
+                windows = sample_sequences(self.windows) if self.windows is not None else None
+                out = self.crail.update(self.transitions.sample() if self.crail.needs("transitions") else None, seq,
+                                        windows)
                 self.counters["updates"] += 1
                 for name, terms in out.items():
                     for k, v in terms.items():

@@ -58,6 +58,8 @@ agent:
     bootstrap: module        # TD target at x': mixture (sum_i alpha_i Q(x', a_i)) | max (max_i Q(x', a_i), as IBRL) | module (head i: Q_i(x', a_i), module i's own return)
     scale: none              # none: softmax(beta * Q) | gap: softmax(beta * (Q_i - mean_j Q_j) / running mean gap)
     gap_decay: 0.99          # smoothing of the running gap per update (scale=gap)
+    n_steps: 1               # steps of its TD target: 1 (TD(0)) | n > 1: windows of n stored steps, each module's head
+                             # summing the rewards of the steps that module acted before bootstrapping (docs/learner.md)
   calibrate:                 # calibrated mixing values (docs/learner.md): every every_frames frames, each module acts
     every_frames: 0          # alone for `episodes` episodes on the evaluation env, and its bias b_i, the mean of
     episodes: 1              # V_i(x_t) - G_t over them, is subtracted from its V_i in Eq. 2; 0: never (the paper's Eq. 2).
