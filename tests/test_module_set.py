@@ -171,6 +171,7 @@ def test_bad_changes_are_named():
 
 # ----------------------------------------------------------------------------- the recipe's schedule
 import sys  # noqa: E402
+import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from hydra import compose, initialize_config_dir  # noqa: E402
@@ -220,6 +221,17 @@ def test_the_schedule_replaces_modules_logs_why_and_resumes_after_a_kill_across_
     recipe.run(config(run_dir))
     assert faults.compare(faults.snapshot(reference), faults.snapshot(run_dir)) == []
     assert module_changes(run_dir) == changes
+
+
+def test_a_set_that_shrinks_goes_on_collecting(tmp_path):
+    """With the queue empty a module retires and the set shrinks: the mixture's per-module outputs change size,
+    and the collector stacks each batch afresh (torch is deprecating the resize of a preallocated output)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = recipe.run(config(tmp_path, "agent.schedule.queue=[]", "agent.schedule.min_modules=1"))
+    assert [(f, c) for f, c, _, _ in module_changes(tmp_path)] == [(40, "retire")]
+    assert result["frames"] == 100 and len(result["eval"]) == 3  # one module, the mixture greedy and stochastic
+    assert not [w for w in caught if "was resized" in str(w.message)], [str(w.message) for w in caught]
 
 
 @pytest.mark.parametrize("override,message", [

@@ -154,10 +154,15 @@ def make_collector(cfg: DictConfig, env: Any, policy: Any, frames: int, worker_e
     """torchrl's ``Collector`` over ``env``, or with ``worker_envs`` a ``MultiSyncCollector`` that steps each of them
     in its own process and stacks their steps, ``[workers, frames_per_batch / workers]``: every batch holds the
     same number of steps of every worker, the layout the window sampler follows. Envs on the CPU; the policy, the
-    data it stores and the updates on ``cfg.device``."""
+    data it stores and the updates on ``cfg.device``. Under ``agent.schedule`` the set of modules, and with it the
+    size of the mixture's per-module outputs, changes between batches: each batch is then stacked afresh
+    (``use_buffers=False``) instead of into buffers preallocated at the first batch's shapes."""
+    schedule = cfg.agent.get("schedule")
+    changing = schedule is not None and schedule.retire_below > 0
     kwargs = dict(frames_per_batch=min(cfg.collector.frames_per_batch, frames), total_frames=frames,
                   exploration_type=ExplorationType.RANDOM, env_device="cpu", policy_device=cfg.device,
-                  storing_device=cfg.device, trust_policy=isinstance(policy, UniformRandomPolicy))  # no parameters
+                  storing_device=cfg.device, trust_policy=isinstance(policy, UniformRandomPolicy),  # no parameters
+                  **({"use_buffers": False} if changing else {}))
     if worker_envs is None:
         return Collector(env, policy, **kwargs)
     return MultiSyncCollector(worker_envs, policy, cat_results="stack", **kwargs)
