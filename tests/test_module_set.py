@@ -179,6 +179,7 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 import crail_torchrl.recipe as recipe  # noqa: E402
 from crail_torchrl.learner.checkpoint import load_checkpoint_files  # noqa: E402
 from crail_torchrl.recipe.logs import module_changes  # noqa: E402
+from crail_torchrl.recipe.run_dir import export_summary  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from scripts import load_script  # noqa: E402
@@ -232,6 +233,15 @@ def test_a_set_that_shrinks_goes_on_collecting(tmp_path):
     assert [(f, c) for f, c, _, _ in module_changes(tmp_path)] == [(40, "retire")]
     assert result["frames"] == 100 and len(result["eval"]) == 3  # one module, the mixture greedy and stochastic
     assert not [w for w in caught if "was resized" in str(w.message)], [str(w.message) for w in caught]
+    # the run's summary for docs/: its changes and scalars, byte for byte, and no checkpoint
+    dest = tmp_path.parent / f"{tmp_path.name}_summary"
+    written = export_summary(tmp_path, dest, drop=("fps", "seconds"))
+    assert (dest / "logs" / "module_set.csv").read_bytes() == (tmp_path / "logs" / "module_set.csv").read_bytes()
+    scalars = sorted(p.relative_to(tmp_path) for p in (tmp_path / "logs" / "scalars").rglob("*.csv")
+                     if "fps" not in p.name and "seconds" not in p.name)
+    assert scalars and all((dest / p).read_bytes() == (tmp_path / p).read_bytes() for p in scalars)
+    assert not (dest / "checkpoint").exists() and not list(dest.rglob("*fps*"))
+    assert len(written) == len(scalars) + 4  # run.json, config.yaml, baselines.json, module_set.csv
 
 
 @pytest.mark.parametrize("override,message", [

@@ -22,7 +22,7 @@ from crail_torchrl.learner.checkpoint import save_checkpoint as save_checkpoint_
 from crail_torchrl.learner.run_lock import check_run_folder_free
 from crail_torchrl.recipe.config import CONFIG_DIR, check_experiment_overrides, validate
 from crail_torchrl.recipe.factories import build, set_torch_options
-from crail_torchrl.recipe.logs import BASELINES_JSON, CHECKPOINT, CONFIG_YAML, LOGS, RUN_JSON, SCALARS
+from crail_torchrl.recipe.logs import BASELINES_JSON, CHECKPOINT, CONFIG_YAML, LOGS, MODULE_SET, RUN_JSON, SCALARS
 
 __all__ = [
     "ABSENT", "LoadedRun", "RESUMABLE_KEYS", "check_resume", "check_run_matches", "config_changes", "export_summary",
@@ -234,13 +234,15 @@ def _experiment_option(saved: DictConfig, path: Path) -> str:
 # ----------------------------------------------------------------------------- what is kept of a run
 def export_summary(run_dir: str | Path, dest: str | Path, drop: tuple[str, ...] = ("fps",)) -> list[Path]:
     """Copies what a finished run is read back from into ``dest``: ``run.json``, ``config.yaml``,
-    ``baselines.json`` and every scalar CSV under ``logs/scalars/`` (less those whose file name holds one of
-    ``drop``), never its checkpoint or videos. The figures, ``bench/protocol_table.py`` and the resume's own
-    checks read the copy as they read the run. Returns the files written."""
+    ``baselines.json``, the changes of its set of modules (``logs/module_set.csv``) and every scalar CSV under
+    ``logs/scalars/`` (less those whose file name holds one of ``drop``), never its checkpoint or videos. The
+    figures, ``bench/protocol_table.py`` and the resume's own checks read the copy as they read the run.
+    Returns the files written."""
     run_dir, dest = Path(run_dir), Path(dest)
     if not (run_dir / RUN_JSON).is_file():
         raise ValueError(f"{run_dir} is not a run folder: it has no {RUN_JSON}.")
-    files = [run_dir / name for name in (RUN_JSON, CONFIG_YAML, BASELINES_JSON) if (run_dir / name).is_file()]
+    names = (RUN_JSON, CONFIG_YAML, BASELINES_JSON, f"{LOGS}/{MODULE_SET}")
+    files = [run_dir / name for name in names if (run_dir / name).is_file()]
     scalars = run_dir / LOGS / SCALARS
     files += sorted(f for f in scalars.rglob("*.csv") if not any(word in f.name for word in drop))
     written = []
