@@ -183,6 +183,26 @@ def test_n_step_head_is_td0_when_its_module_did_not_act_next():
     torch.testing.assert_close(y[0, 1], two, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("n_steps", [1, 3])
+def test_acted_only_fits_each_head_where_its_module_acted_by_hand(n_steps):
+    loss, w, b = arbiter("module", n_steps=n_steps, acted_only=True)
+    comps = [[0, 0, 1], [1, 1, 1], [1, 0, 0], [0, 1, 1]]
+    td = windows(comps, n=3) if n_steps > 1 else windows(comps, n=3)[:, 0]
+    y = loss.target_value(td)
+    first = td[:, 0] if n_steps > 1 else td
+    q = linear(w, b, first["observation"], first["action"])  # [4, 2]
+    acted = torch.tensor([c[0] for c in comps])
+    by_hand = sum(((q[i, a] - y[i, a]) ** 2) for i, a in enumerate(acted.tolist())) / 4
+    torch.testing.assert_close(loss(td)["loss_arbiter"], by_hand, atol=1e-5, rtol=1e-5)
+    # a head whose module acted nowhere in the batch gets no gradient
+    none = windows([[1, 1, 1]] * 2, n=3)
+    none = none if n_steps > 1 else none[:, 0]
+    loss.zero_grad()
+    loss(none)["loss_arbiter"].backward()
+    grad = next(p.grad for name, p in loss.named_parameters() if name.endswith("weight"))
+    assert grad[0].abs().sum() == 0 and grad[1].abs().sum() > 0
+
+
 def test_twin_nets_take_the_minimum():
     loss, w, b = arbiter("module", num_qvalue_nets=2)
     with torch.no_grad():  # net 0 as LinearQ, net 1 shifted by +1 on output 0 and -1 on output 1
@@ -253,6 +273,8 @@ def test_bad_inputs_are_named():
         ArbiterLoss(q, actors, bootstrap="max", n_steps=0)
     with pytest.raises(ValueError, match="n_steps > 1 .* bootstrap='max'"):
         ArbiterLoss(q, actors, bootstrap="max", n_steps=3)
+    with pytest.raises(ValueError, match="acted_only .* needs bootstrap='module'.*got bootstrap='max'"):
+        ArbiterLoss(q, actors, bootstrap="max", acted_only=True)
     windowed, _, _ = arbiter("module", n_steps=3)
     with pytest.raises(ValueError, match=r"windows of shape \[B, 3\].*got a batch of shape \[5\]"):
         windowed(batch())

@@ -110,7 +110,7 @@ def test_cpg_sac_recipe_with_an_n_step_arbiter(tmp_path):
     with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=[
             f"run_dir={tmp_path}", *TINY, "collector.updates_per_frame=0.25", "experiment=cpg_sac",
-            "agent.mixing_source=arbiter", "agent.hold_steps=5", "agent.arbiter.n_steps=5"])
+            "agent.mixing_source=arbiter", "agent.hold_steps=5", "agent.arbiter.n_steps=5", "agent.arbiter.acted_only=true"])
     result = recipe.run(cfg)
     assert result["frames"] == 40
     logged = sorted(p.name for p in (tmp_path / "logs" / "scalars" / "loss").rglob("*.csv") if "arbiter" in str(p))
@@ -123,5 +123,15 @@ def test_n_step_arbiter_with_max_bootstrap_is_refused_before_anything_is_written
                                            "agent.mixing_source=arbiter", "agent.arbiter.n_steps=3",
                                            "agent.arbiter.bootstrap=max"])
     with pytest.raises(ValueError, match="agent.arbiter.n_steps=3 .* bootstrap=max"):
+        recipe.run(cfg)
+    assert not (tmp_path / "run").exists()
+
+
+def test_acted_only_without_one_head_per_module_is_refused_before_anything_is_written(tmp_path):
+    with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[f"run_dir={tmp_path / 'run'}", *TINY, "experiment=cpg_sac",
+                                           "agent.mixing_source=arbiter", "agent.arbiter.acted_only=true",
+                                           "agent.arbiter.bootstrap=mixture"])
+    with pytest.raises(ValueError, match="agent.arbiter.acted_only=true .* needs agent.arbiter.bootstrap=module.*got mixture"):
         recipe.run(cfg)
     assert not (tmp_path / "run").exists()

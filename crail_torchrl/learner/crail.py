@@ -29,7 +29,7 @@ PAPER_MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "rein
 MIXING_SOURCES = ("own", "arbiter")
 # the arbiter's defaults (ArbiterLoss): one (256, 256) Q head scoring each module's mean action
 ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "module", "scale": "none",
-                    "gap_decay": 0.99, "n_steps": 1}
+                    "gap_decay": 0.99, "n_steps": 1, "acted_only": False}
 def warn_without_explorer(modules: Any, when: str = "") -> None:
     """Warns when every module is deterministic (DPG or fixed controllers): section 3.2.3 needs one to explore."""
     if not any(isinstance(m.actor, StochasticActor) for m in modules):
@@ -169,7 +169,8 @@ class CRAIL:
             arbiter_kwargs (mapping): the arbiter's options over ``ARBITER_DEFAULTS``:
                 ``preset`` (its Q network), ``num_qvalue_nets``, ``samples``, ``bootstrap``,
                 ``scale``, ``gap_decay``, ``n_steps`` (> 1: it trains on windows of that many
-                steps, :meth:`update`'s ``windows``); its step size is ``lr["arbiter"]``.
+                steps, :meth:`update`'s ``windows``), ``acted_only`` (each head fitted at its
+                own module's steps only); its step size is ``lr["arbiter"]``.
             reinforce_kwargs (mapping): extra ``ISReinforceLoss`` arguments
                 (``weighting``, ``truncation``, ``baseline``).
             max_grad_norm (float or mapping, optional): gradient-norm clipping: one

@@ -91,6 +91,10 @@ class ArbiterLoss(LossModule):
         gap_decay (float): the running gap's smoothing per update, in [0, 1). Defaults to 0.99.
         n_steps (int): steps of the TD target (1: TD(0) on transitions; n > 1: the n-step target of the
             module docstring on ``[B, n]`` windows; ``"module"`` and ``"mixture"`` only). Defaults to 1.
+        acted_only (bool): under ``"module"``, head i is fitted only at the steps (the windows' first steps)
+            where module i acted (the stored ``component``), so that no head extrapolates to the other modules'
+            actions; a head whose module acted nowhere in a batch is not moved by it. Defaults to ``False``
+            (every head at every step, off-policy).
         loss_function (str): torchrl's ``distance_loss`` name. Defaults to ``"l2"``.
         names (sequence of str, optional): module names, for error messages.
 
@@ -152,6 +156,7 @@ class ArbiterLoss(LossModule):
         scale: str = "none",
         gap_decay: float = 0.99,
         n_steps: int = 1,
+        acted_only: bool = False,
         loss_function: str = "l2",
         names: Sequence[str] | None = None,
     ) -> None:
@@ -177,12 +182,15 @@ class ArbiterLoss(LossModule):
             raise ValueError("arbiter n_steps > 1 follows the policy that acted (bootstrap='module': each module on its "
                              "own steps; 'mixture': every step), but bootstrap='max' evaluates a greedy policy no stored "
                              "step followed; use n_steps=1 with 'max'.")
+        if acted_only and bootstrap != "module":
+            raise ValueError(f"arbiter acted_only fits head i at module i's own steps, so it needs bootstrap='module' "
+                             f"(one head per module), got bootstrap={bootstrap!r}.")
         if not (isinstance(gap_decay, (int, float)) and 0 <= gap_decay < 1):
             raise ValueError(f"arbiter gap_decay must be in [0, 1), got {gap_decay!r}.")
         self.beta = check_coef("beta", beta)
         self.num_qvalue_nets, self.samples, self.bootstrap, self.scale = num_qvalue_nets, samples, bootstrap, scale
         self.gap_decay, self.loss_function, self.names = float(gap_decay), loss_function, names
-        self.n_steps = n_steps
+        self.n_steps, self.acted_only = n_steps, bool(acted_only)
         # the actors belong to their modules: registered here, their parameters would join this loss's
         # optimiser; a reference, not a submodule (compat.py)
         set_unregistered(self, "_actors", actors)
@@ -402,7 +410,13 @@ class ArbiterLoss(LossModule):
         if self.n_steps > 1:  # Q is fitted at each window's first step
             tensordict = tensordict[:, 0]
         pred = self._q(self.qvalue_network_params, tensordict.get("observation"), tensordict.get(self.tensor_keys.action))
-        loss = distance_loss(pred, target.expand_as(pred), self.loss_function).mean()  # every net, every output
+        error = distance_loss(pred, target.expand_as(pred), self.loss_function)  # [H, *B, K]: every net, every output
+        if self.acted_only:  # head i where module i acted
+            acted = tensordict.get(self.tensor_keys.component).reshape(*pred.shape[1:-1], 1)
+            mask = (acted == torch.arange(pred.shape[-1], device=pred.device)).to(error.dtype).expand_as(error)
+            loss = (error * mask).sum() / mask.sum().clamp_min(1.0)
+        else:
+            loss = error.mean()
         with torch.no_grad():
             if self.scale == "gap":  # the running scale of the gaps at replay states
                 scores = self.module_values(tensordict)

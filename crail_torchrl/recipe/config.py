@@ -245,6 +245,7 @@ SCHEMA: dict[str, Check] = {
     "agent.arbiter.scale": choice(ARBITER_SCALES),
     "agent.arbiter.gap_decay": number(0.0, below=1.0),
     "agent.arbiter.n_steps": integer(1),
+    "agent.arbiter.acted_only": boolean(),
     "agent.calibrate.every_frames": integer(0),
     "agent.calibrate.episodes": integer(1),
     "agent.weighting": choice(WEIGHTINGS, "weightings"),
@@ -430,6 +431,9 @@ def validate_calibration(cfg: DictConfig) -> None:
         raise ValueError(f"agent.arbiter.n_steps={arbiter.n_steps} follows the policy that acted (agent.arbiter.bootstrap="
                          "module or mixture), but bootstrap=max evaluates a greedy policy no stored step followed: set "
                          "agent.arbiter.n_steps=1 or agent.arbiter.bootstrap=module.")
+    if cfg.agent.mixing_source == "arbiter" and arbiter.acted_only and arbiter.bootstrap != "module":
+        raise ValueError(f"agent.arbiter.acted_only=true fits each module's head at that module's own steps, so it needs "
+                         f"agent.arbiter.bootstrap=module (one head per module), got {arbiter.bootstrap}.")
     if cfg.agent.mixing_source == "arbiter" and cfg.learner.mode == "async":
         raise ValueError("agent.mixing_source=arbiter needs learner.mode=sync: the arbiter trains in the learner's loop, "
                          "beside every module; set learner.mode=sync or agent.mixing_source=own.")

@@ -60,6 +60,8 @@ agent:
     gap_decay: 0.99          # smoothing of the running gap per update (scale=gap)
     n_steps: 1               # steps of its TD target: 1 (TD(0)) | n > 1: windows of n stored steps, each module's head
                              # summing the rewards of the steps that module acted before bootstrapping (docs/learner.md)
+    acted_only: false        # true: each module's head is fitted only at the steps that module acted (bootstrap=module;
+                             # no head extrapolates to the other modules' actions)
   calibrate:                 # calibrated mixing values (docs/learner.md): every every_frames frames, each module acts
     every_frames: 0          # alone for `episodes` episodes on the evaluation env, and its bias b_i, the mean of
     episodes: 1              # V_i(x_t) - G_t over them, is subtracted from its V_i in Eq. 2; 0: never (the paper's Eq. 2).
