@@ -117,21 +117,15 @@ def test_cpg_sac_recipe_with_an_n_step_arbiter(tmp_path):
     assert logged, "the arbiter logged no loss"
 
 
-def test_n_step_arbiter_with_max_bootstrap_is_refused_before_anything_is_written(tmp_path):
+@pytest.mark.parametrize("overrides,message", [
+    (["agent.arbiter.n_steps=3", "agent.arbiter.bootstrap=max"], "agent.arbiter.n_steps=3 .* bootstrap=max"),
+    (["agent.arbiter.acted_only=true", "agent.arbiter.bootstrap=mixture"],
+     "agent.arbiter.acted_only=true .* needs agent.arbiter.bootstrap=module.*got mixture"),
+])
+def test_arbiter_options_that_need_another_bootstrap_are_refused_before_anything_is_written(tmp_path, overrides, message):
     with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=[f"run_dir={tmp_path / 'run'}", *TINY, "experiment=cpg_sac",
-                                           "agent.mixing_source=arbiter", "agent.arbiter.n_steps=3",
-                                           "agent.arbiter.bootstrap=max"])
-    with pytest.raises(ValueError, match="agent.arbiter.n_steps=3 .* bootstrap=max"):
-        recipe.run(cfg)
-    assert not (tmp_path / "run").exists()
-
-
-def test_acted_only_without_one_head_per_module_is_refused_before_anything_is_written(tmp_path):
-    with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=[f"run_dir={tmp_path / 'run'}", *TINY, "experiment=cpg_sac",
-                                           "agent.mixing_source=arbiter", "agent.arbiter.acted_only=true",
-                                           "agent.arbiter.bootstrap=mixture"])
-    with pytest.raises(ValueError, match="agent.arbiter.acted_only=true .* needs agent.arbiter.bootstrap=module.*got mixture"):
+                                           "agent.mixing_source=arbiter", *overrides])
+    with pytest.raises(ValueError, match=message):
         recipe.run(cfg)
     assert not (tmp_path / "run").exists()
