@@ -16,11 +16,18 @@ actor). The sides, HalfCheetah-v5, ``--frames`` frames (100k), batches of 1,000 
 - ``report``: per curve, the mean over seeds at every evaluation, the AUC (mean of the evaluations from
   ``--every`` frames to ``--frames``) of every seed with its mean and range, the first frame and training
   seconds at which each seed's mean return reaches ``--reach``, the targets, and a figure with seed bands.
+- ``sweep``: the whole comparison in one command. For each of ``--seeds`` (in order) each of ``--sides``
+  (mixture, alone, stock) runs as its own process of this script, ``--jobs`` at a time, one thread each,
+  its output in ``<runs>/logs/<side>_s<seed>.log``; a finished run (its ``baselines.json``, or the stock
+  side's CSV) is skipped, an unfinished one resumes; then ``report`` over everything under ``--runs`` and
+  ``--stock-dir``. Hydra overrides after ``--`` go to every recipe run, ``--mixture KEY=VALUE ...`` to the
+  mixture's only.
 
     python bench/prior_vs_sac.py mixture --seed 0 -- agent.mixing_source=arbiter
     python bench/prior_vs_sac.py alone --seed 0
     python bench/prior_vs_sac.py stock --seed 0 --rl-repo PATH      # a checkout of pytorch/rl
     python bench/prior_vs_sac.py report --figure prior_vs_sac.png   # every run under runs/prior/<task>
+    python bench/prior_vs_sac.py sweep --seeds 0 1 2 --jobs 2 --rl-repo PATH --mixture agent.mixing_source=arbiter
 
 Training seconds are collection and updates on this machine (``train/seconds`` of a run; the stock loop
 timed the same way), evaluations excluded. ``--export docs/prior/HalfCheetah-v5`` copies each run's summary
@@ -32,7 +39,9 @@ import argparse
 import csv
 import re
 import statistics
+import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -72,9 +81,12 @@ def run_recipe(overrides: list[str]) -> None:
     run(cfg)
 
 
+def default_label(kind: str) -> str:
+    return "cpg_sac" if kind == "mixture" else f"single_{MODULE}"
+
+
 def run_dir(args, kind: str) -> Path:
-    label = args.label or ("cpg_sac" if kind == "mixture" else f"single_{MODULE}")
-    return Path(args.runs) / f"{label}_s{args.seed}"
+    return Path(args.runs) / f"{args.label or default_label(kind)}_s{args.seed}"
 
 
 def run_mixture(args) -> None:
@@ -104,7 +116,7 @@ def run_stock(args) -> Path:
         print(f"stock s{args.seed} {frames} frames: {greedy:.1f} (stochastic {stochastic:.1f}), {seconds:.0f} s",
               flush=True)
 
-    stock_sac(args.rl_repo, args.seed, args.frames, on_eval, args.task, args.backend)
+    stock_sac(args.rl_repo, args.seed, args.frames, on_eval, args.task, args.backend, every=args.every)
     path = Path(args.stock_dir) / f"stock_s{args.seed}.csv"
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
@@ -112,6 +124,70 @@ def run_stock(args) -> Path:
         writer.writerow(["frames", "return", "return_stochastic", "seconds"])
         writer.writerows(rows)
     return path
+
+
+# ----------------------------------------------------------------------------- sweep
+SIDES = ("mixture", "alone", "stock")
+
+
+def finished(args, side: str, seed: int) -> bool:
+    if side == "stock":
+        return (Path(args.stock_dir) / f"stock_s{seed}.csv").is_file()
+    label = (args.label if side == "mixture" else None) or default_label(side)  # the sweep labels the mixture only
+    return (Path(args.runs) / f"{label}_s{seed}" / "baselines.json").is_file()
+
+
+def side_command(args, side: str, seed: int) -> list[str]:
+    """This script's command line for one side and seed, with the sweep's protocol."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), side, "--seed", str(seed), "--backend", args.backend,
+           "--frames", str(args.frames), "--every", str(args.every), "--episodes", str(args.episodes),
+           "--runs", args.runs, "--stock-dir", args.stock_dir, "--threads", str(args.threads)]
+    if side == "stock":
+        return [*cmd, "--rl-repo", args.rl_repo]
+    if side == "mixture" and args.label:
+        cmd += ["--label", args.label]
+    if args.export:
+        cmd += ["--export", args.export]
+    return [*cmd, "--", *args.overrides, *(args.mixture if side == "mixture" else [])]
+
+
+def sweep(args) -> list[str]:
+    """Every side of every seed, ``--jobs`` processes at a time; then the report. Returns the failed jobs."""
+    unknown = [side for side in args.sides if side not in SIDES]
+    if unknown:
+        raise SystemExit(f"unknown sides {unknown}; valid: {list(SIDES)}.")
+    if "stock" in args.sides and not (Path(args.rl_repo or "") / "sota-implementations" / "sac" / "utils.py").is_file():
+        raise SystemExit(f"the stock side needs a checkout of pytorch/rl: no sota-implementations/sac under "
+                         f"--rl-repo {args.rl_repo!r} (or leave stock out of --sides)")
+    logs = Path(args.runs) / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    queue = [(side, seed) for seed in args.seeds for side in args.sides]
+    running: dict[tuple[str, int], subprocess.Popen] = {}
+    failed = []
+    while queue or running:
+        while queue and len(running) < args.jobs:
+            side, seed = queue.pop(0)
+            if finished(args, side, seed):
+                print(f"{side} s{seed}: finished before, skipped", flush=True)
+                continue
+            log = logs / f"{side}_s{seed}.log"
+            print(f"{side} s{seed}: started, output in {log}", flush=True)
+            with log.open("a") as out:
+                running[side, seed] = subprocess.Popen(side_command(args, side, seed), stdout=out,
+                                                       stderr=subprocess.STDOUT)
+        for job, proc in list(running.items()):
+            if proc.poll() is not None:
+                del running[job]
+                status = "done" if proc.returncode == 0 else f"failed (rc {proc.returncode})"
+                print(f"{job[0]} s{job[1]}: {status}", flush=True)
+                if proc.returncode != 0:
+                    failed.append(f"{job[0]} s{job[1]} (see {logs / f'{job[0]}_s{job[1]}.log'})")
+        time.sleep(0.2)
+    args.runs_to_report = []
+    report(args)
+    if failed:
+        print(f"failed: {', '.join(failed)}", flush=True)
+    return failed
 
 
 # ----------------------------------------------------------------------------- report
@@ -270,7 +346,7 @@ def main(argv: list[str] | None = None) -> None:
     overrides = argv[argv.index("--") + 1:] if "--" in argv else []
     argv = argv[:argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("side", choices=["mixture", "alone", "stock", "report"])
+    parser.add_argument("side", choices=["mixture", "alone", "stock", "report", "sweep"])
     parser.add_argument("runs_to_report", nargs="*", help="report: run folders (default: every one under --runs)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--backend", choices=sorted(TASKS), default="gymnasium",
@@ -287,6 +363,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--figure", default=None, help="report: write the figure here")
     parser.add_argument("--export", default=None, help="mixture, alone: copy the finished run's summary into this folder")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sweep: the seeds, in order")
+    parser.add_argument("--sides", nargs="+", default=list(SIDES), help=f"sweep: any of {list(SIDES)}")
+    parser.add_argument("--jobs", type=int, default=1, help="sweep: processes at once (one core each)")
+    parser.add_argument("--mixture", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="sweep: hydra overrides for the mixture's runs only")
     args = parser.parse_args(argv)
     args.overrides = overrides
     args.task = TASKS[args.backend]
@@ -295,6 +376,12 @@ def main(argv: list[str] | None = None) -> None:
     if args.side == "report":
         report(args)
         return
+    if args.side == "sweep":
+        if args.runs_to_report:
+            parser.error(f"run folders are read by report only, got {args.runs_to_report}")
+        if args.jobs < 1:
+            parser.error(f"--jobs must be at least 1, got {args.jobs}")
+        sys.exit(1 if sweep(args) else 0)
     if args.runs_to_report:
         parser.error(f"run folders are read by report only, got {args.runs_to_report}")
     torch.set_num_threads(args.threads)

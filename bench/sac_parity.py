@@ -67,11 +67,12 @@ def run_ours(args) -> list[tuple[int, float]]:
     return [(int(float(s)), float(r)) for s, r in rows if int(float(s)) > 0 and int(float(s)) % 10000 == 0]
 
 
-def stock_sac(rl_repo: str | None, seed: int, frames: int, on_eval, task: str = TASK, backend: str = "gymnasium") -> None:
+def stock_sac(rl_repo: str | None, seed: int, frames: int, on_eval, task: str = TASK, backend: str = "gymnasium",
+              every: int = 10000) -> None:
     """torchrl's ``sota-implementations/sac`` (its factories and the loop of its ``sac.py``) on ``task``
     (a Gymnasium id, or ``"<domain>-<task>"`` with ``backend="dm_control"``).
 
-    Every 10k frames it calls ``on_eval(frames, seconds, actor)``: ``seconds`` is the time spent
+    Every ``every`` frames (10k) it calls ``on_eval(frames, seconds, actor)``: ``seconds`` is the time spent
     collecting and updating so far (evaluations excluded), ``actor`` the recipe's policy module."""
     from omegaconf import OmegaConf
 
@@ -112,7 +113,7 @@ def stock_sac(rl_repo: str | None, seed: int, frames: int, on_eval, task: str = 
                     opt.step()
                     opt.zero_grad(set_to_none=True)
                 target_net_updater.step()
-        if done % 10000 < cfg.collector.frames_per_batch:
+        if done % every < cfg.collector.frames_per_batch:
             seconds += time.perf_counter() - t0
             on_eval(done, seconds, model[0])
             t0 = time.perf_counter()

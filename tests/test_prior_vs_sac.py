@@ -26,10 +26,22 @@ def curve(path: Path) -> dict[int, float]:
 @pytest.mark.xdist_group("prior_vs_sac")
 def test_report_of_real_tiny_runs_against_the_definitions(tmp_path):
     runs, stock, docs = tmp_path / "runs", tmp_path / "stock", tmp_path / "docs"
-    run("mixture", *TINY, "--runs", str(runs), "--label", "cpg_sac_arbiter", "--export", str(docs), "--",
-        *RECIPE_TINY, "agent.mixing_source=arbiter", "agent.hold_steps=5")
-    run("alone", *TINY, "--runs", str(runs), "--", *RECIPE_TINY, "collector.init_random_frames=20")
     stock.mkdir()
+    # the sweep: both recipe sides of seed 0 as two processes at once, the mixture's own overrides to it only
+    out = run("sweep", *TINY, "--seeds", "0", "--sides", "mixture", "alone", "--jobs", "2", "--runs", str(runs),
+              "--stock-dir", str(stock), "--label", "cpg_sac_arbiter", "--export", str(docs),
+              "--mixture", "agent.mixing_source=arbiter", "agent.hold_steps=5",
+              "--", *RECIPE_TINY, "collector.init_random_frames=20")
+    assert "mixture s0: done" in out and "alone s0: done" in out, out
+    assert "| mixture (greedy) [cpg_sac_arbiter] | 1 |" in out and "| SAC alone | 1 |" in out, out
+    assert (runs / "logs" / "mixture_s0.log").is_file() and (runs / "logs" / "alone_s0.log").is_file()
+    mixture_config = (runs / "cpg_sac_arbiter_s0" / "config.yaml").read_text()
+    assert "hold_steps: 5" in mixture_config and "mixing_source: arbiter" in mixture_config
+    alone_config = (runs / "single_sac2_nn256_s0" / "config.yaml").read_text()
+    assert "hold_steps: 1" in alone_config and "mixing_source: own" in alone_config  # the mixture's overrides only
+    rerun = run("sweep", *TINY, "--seeds", "0", "--sides", "mixture", "alone", "--runs", str(runs),
+                "--stock-dir", str(stock), "--label", "cpg_sac_arbiter")
+    assert "mixture s0: finished before, skipped" in rerun and "alone s0: finished before, skipped" in rerun, rerun
     (stock / "stock_s0.csv").write_text("frames,return,return_stochastic,seconds\n20,1.0,0.5,3.0\n40,9.0,2.0,7.0\n")
     # the exported summary holds the scalars, not the checkpoint
     exported = docs / "cpg_sac_arbiter_s0"
@@ -62,3 +74,14 @@ def test_stock_without_a_torchrl_checkout_is_named(tmp_path):
     result = subprocess.run([sys.executable, str(SCRIPT), "stock", "--rl-repo", str(tmp_path)], capture_output=True, text=True)
     assert result.returncode == 1
     assert f"no torchrl SAC recipe under {tmp_path}/sota-implementations/sac: pass --rl-repo" in result.stderr
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--sides", "mixture", "stok"], "unknown sides ['stok']; valid: ['mixture', 'alone', 'stock']"),
+    (["--sides", "stock"], "the stock side needs a checkout of pytorch/rl: no sota-implementations/sac under --rl-repo"),
+])
+def test_a_sweep_refuses_before_it_runs_anything(tmp_path, args, message):
+    result = subprocess.run([sys.executable, str(SCRIPT), "sweep", "--runs", str(tmp_path / "runs"), *args],
+                            capture_output=True, text=True)
+    assert result.returncode == 1 and message in result.stderr, result.stderr
+    assert not (tmp_path / "runs").exists()
