@@ -1,6 +1,7 @@
 """A prior and a learner against the user's alternative: the cpg_sac mixture against torchrl's stock SAC.
 
-Every side is scored by one function (``crail_torchrl.recipe.evaluation.evaluate``) on one evaluation env
+Every side is scored by one function (``crail_torchrl.recipe.evaluation.evaluate``, its episodes side by side in an
+``EpisodeBatch`` as the recipe's ``eval.batched``) on one evaluation env
 (HalfCheetah-v5, or cheetah-run with ``--backend dm_control``; seed ``seed + 1000``), every policy of a seed from the same initial states
 (``episode_seeds``): ``--episodes`` deterministic episodes every ``--every`` frames, and the same episodes
 with each policy's exploration (pi_bar for the mixture, the CPG with its noise, stock SAC's stochastic
@@ -37,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import re
 import statistics
 import subprocess
@@ -102,16 +104,18 @@ def run_stock(args) -> Path:
     from torchrl.envs.utils import ExplorationType
 
     from crail_torchrl.envs import make_env
-    from crail_torchrl.recipe.evaluation import episode_seeds, evaluate
+    from crail_torchrl.recipe.evaluation import EpisodeBatch, episode_seeds, evaluate
     from sac_parity import stock_sac
 
-    eval_env = make_env(args.task, args.backend, seed=args.seed + 1000, max_episode_steps=1000)  # the recipe's
+    make_eval_env = functools.partial(make_env, args.task, args.backend, seed=args.seed + 1000, max_episode_steps=1000)
+    eval_env = make_eval_env()  # the recipe's
     seeds = episode_seeds(args.seed, args.episodes)
+    batch = EpisodeBatch(make_eval_env, seeds) if len(seeds) > 1 else None  # as the recipe's eval.batched
     rows = []
 
     def on_eval(frames, seconds, actor):
-        greedy = evaluate(actor, eval_env, args.episodes, 1000, ExplorationType.DETERMINISTIC, seeds=seeds)
-        stochastic = evaluate(actor, eval_env, args.episodes, 1000, ExplorationType.RANDOM, seeds=seeds)
+        greedy = evaluate(actor, eval_env, args.episodes, 1000, ExplorationType.DETERMINISTIC, seeds=seeds, batch=batch)
+        stochastic = evaluate(actor, eval_env, args.episodes, 1000, ExplorationType.RANDOM, seeds=seeds, batch=batch)
         rows.append((frames, greedy, stochastic, seconds))
         print(f"stock s{args.seed} {frames} frames: {greedy:.1f} (stochastic {stochastic:.1f}), {seconds:.0f} s",
               flush=True)

@@ -35,9 +35,10 @@ except ImportError as err:  # pragma: no cover - the recipes extra is missing
 
 from crail_torchrl.recipe.config import CONFIG_DIR, EXPERIMENTS, SCHEMA, check_schema, validate  # noqa: E402
 from crail_torchrl.recipe.evaluation import (  # noqa: E402
-    eval_rollouts, eval_seeds, evaluate, evaluate_all, evaluate_baselines, final_weights, value_calibration,
+    EpisodeBatch, eval_rollouts, eval_seeds, evaluate, evaluate_all, evaluate_baselines, final_weights, make_episode_batch,
+    value_calibration,
 )
-from crail_torchrl.recipe.factories import build, env_makers, make_collector  # noqa: E402
+from crail_torchrl.recipe.factories import build, env_makers, make_collector, make_eval_env  # noqa: E402
 from crail_torchrl.recipe.loop import Training, run  # noqa: E402
 from crail_torchrl.recipe.run_dir import (  # noqa: E402
     RESUMABLE_KEYS, LoadedRun, load_checkpoint, load_run, preflight, resumable, truncate_csv_logs,
@@ -45,8 +46,8 @@ from crail_torchrl.recipe.run_dir import (  # noqa: E402
 from crail_torchrl.recipe.sweeps import Preflight  # noqa: E402
 
 __all__ = [
-    "CONFIG_DIR", "EXPERIMENTS", "LoadedRun", "Preflight", "RESUMABLE_KEYS", "SCHEMA", "Training", "build",
+    "CONFIG_DIR", "EXPERIMENTS", "EpisodeBatch", "LoadedRun", "Preflight", "RESUMABLE_KEYS", "SCHEMA", "Training", "build",
     "check_schema", "env_makers", "eval_rollouts", "eval_seeds", "evaluate", "evaluate_all", "evaluate_baselines",
-    "final_weights", "load_checkpoint", "load_run", "make_collector", "preflight", "resumable", "run",
-    "truncate_csv_logs", "validate", "value_calibration",
+    "final_weights", "load_checkpoint", "load_run", "make_collector", "make_episode_batch", "make_eval_env", "preflight", "resumable",
+    "run", "truncate_csv_logs", "validate", "value_calibration",
 ]

@@ -277,6 +277,7 @@ SCHEMA: dict[str, Check] = {
     "eval.episodes": integer(0),
     "eval.max_episode_steps": positive_int(),
     "eval.same_initial_states": boolean(),
+    "eval.batched": boolean(),
     "eval.stochastic_modules": boolean(),
     "eval.video": boolean(),
     "eval.video_modules": boolean(),
@@ -293,7 +294,7 @@ SCHEMA: dict[str, Check] = {
 }
 # keys that a configuration may leave out: the experiment's own, and those read with a default
 OPTIONAL = ("experiment.module", "experiment.mass_change_fraction", "collector.num_envs", "collector.parallel",
-            "collector.workers", "collector.max_seconds", "eval.same_initial_states")
+            "collector.workers", "collector.max_seconds", "eval.same_initial_states", "eval.batched")
 
 
 def _leaves(tree: Any, prefix: str = "") -> list[str]:

@@ -9,11 +9,12 @@ from __future__ import annotations
 import functools
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
+from torchrl.envs import EnvBase, SerialEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from crail_torchrl.learner import CRAIL, returns_to_go
@@ -24,19 +25,83 @@ from crail_torchrl.recipe.logs import (
 )
 
 __all__ = [
-    "EvalVideos", "episode_seeds", "eval_rollouts", "eval_seeds", "evaluate", "evaluate_all", "evaluate_baselines", "final_weights",
-    "log_evaluation", "make_eval_videos", "mean_return", "run_baselines", "value_calibration",
+    "EpisodeBatch", "EvalVideos", "episode_seeds", "eval_rollouts", "eval_seeds", "evaluate", "evaluate_all",
+    "evaluate_baselines", "final_weights", "log_evaluation", "make_episode_batch", "make_eval_videos", "mean_return",
+    "run_baselines", "value_calibration",
 ]
 
 
 # ----------------------------------------------------------------------------- episodes
+class _LastBuilt:
+    """An env maker that keeps the env it built last: torchrl's ``SerialEnv`` builds one env to read the specs
+    (and closes it) and then the one it steps, which is the one kept."""
+
+    def __init__(self, make: Callable[[], EnvBase]) -> None:
+        self.make = make
+        self.env: EnvBase | None = None
+
+    def __call__(self) -> EnvBase:
+        self.env = self.make()
+        return self.env
+
+
+class EpisodeBatch:
+    """The evaluation episodes of one set of initial states, run side by side: ``len(seeds)`` copies of the
+    evaluation env in a torchrl ``SerialEnv``, each policy called once per step for all of them.
+
+    Episode ``k`` starts after copy ``k``'s ``set_seed(seeds[k])``, as :func:`eval_rollouts` starts its episode
+    ``k`` on one env, so both give every policy the same initial states. Greedy returns agree with the one-env
+    episodes up to float rounding (a network's batched matrix product rounds differently from its one-row
+    product, and a chaotic gait can carry such a rounding far); stochastic ones draw their noise in another
+    order. A copy whose episode ends stops being stepped (torchrl's partial steps) until all have ended.
+
+    Args:
+        make (callable): builds one evaluation env (the run's, with its transforms).
+        seeds (list of int): one seed per episode (:func:`episode_seeds`).
+    """
+
+    def __init__(self, make: Callable[[], EnvBase], seeds: list[int]) -> None:
+        if not seeds:
+            raise ValueError("an EpisodeBatch runs at least one episode; got no seeds.")
+        self.seeds = list(seeds)
+        self._makers = [_LastBuilt(make) for _ in self.seeds]
+        self.env = SerialEnv(len(self.seeds), self._makers)
+        self.env.start()
+
+    @property
+    def envs(self) -> list[EnvBase]:
+        """The copies, in episode order (for changes that must reach every one, as a body's mass)."""
+        return [m.env for m in self._makers if m.env is not None]
+
+    def rollouts(self, policy: Any, max_steps: int,
+                 exploration: ExplorationType = ExplorationType.DETERMINISTIC) -> list[TensorDictBase]:
+        """One episode per seed, each cut at its end: what ``eval_rollouts(policy, env, len(seeds), max_steps,
+        exploration, seeds=seeds)`` returns."""
+        for env, seed in zip(self.envs, self.seeds):
+            env.set_seed(seed)
+        with set_exploration_type(exploration):
+            out = self.env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True)
+        done = out.get(("next", "done")).reshape(out.shape)  # [episodes, steps]; steps after an end repeat it
+        ends = torch.where(done.any(-1), done.long().argmax(-1) + 1, torch.full_like(done[:, 0], out.shape[1], dtype=torch.long))
+        return [out[k, : int(ends[k])] for k in range(len(self.seeds))]
+
+    def close(self) -> None:
+        self.env.close(raise_if_closed=False)
+
+
 @torch.no_grad()
 def eval_rollouts(policy: Any, env: Any, episodes: int, max_steps: int,
                   exploration: ExplorationType = ExplorationType.DETERMINISTIC, record: Any = None,
-                  seeds: list[int] | None = None) -> list[TensorDictBase]:
+                  seeds: list[int] | None = None, batch: EpisodeBatch | None = None) -> list[TensorDictBase]:
     """``episodes`` episodes of ``policy``, greedy by default. ``record(policy, exploration)``, if given,
     runs the first episode instead (rendering it) and returns its rollout. ``seeds``: episode i starts
-    after ``env.set_seed(seeds[i])``, so that every policy given the same seeds starts from the same states."""
+    after ``env.set_seed(seeds[i])``, so that every policy given the same seeds starts from the same states.
+    ``batch``: an :class:`EpisodeBatch` of these seeds, which runs the episodes side by side instead (not when
+    recording)."""
+    if batch is not None and record is None and seeds is not None:
+        if list(seeds) != batch.seeds:
+            raise ValueError(f"the EpisodeBatch runs the episodes of seeds {batch.seeds}; asked for {list(seeds)}.")
+        return batch.rollouts(policy, max_steps, exploration)
     out = []
     with set_exploration_type(exploration):
         for i in range(episodes):
@@ -55,9 +120,9 @@ def mean_return(rollouts: list[TensorDictBase]) -> float:
 
 def evaluate(policy: Any, env: Any, episodes: int, max_steps: int,
              exploration: ExplorationType = ExplorationType.DETERMINISTIC, record: Any = None,
-             seeds: list[int] | None = None) -> float:
+             seeds: list[int] | None = None, batch: EpisodeBatch | None = None) -> float:
     """Mean return of ``policy`` over ``episodes`` episodes (paper: 10 per module), greedy by default."""
-    return mean_return(eval_rollouts(policy, env, episodes, max_steps, exploration, record, seeds))
+    return mean_return(eval_rollouts(policy, env, episodes, max_steps, exploration, record, seeds, batch))
 
 
 def eval_seeds(cfg: DictConfig, episodes: int) -> list[int] | None:
@@ -66,6 +131,16 @@ def eval_seeds(cfg: DictConfig, episodes: int) -> list[int] | None:
     if not cfg.eval.get("same_initial_states", False):
         return None
     return episode_seeds(cfg.seed, episodes)
+
+
+def make_episode_batch(cfg: DictConfig, make: Callable[[], EnvBase]) -> EpisodeBatch | None:
+    """The run's :class:`EpisodeBatch` (``make`` builds one evaluation env) with ``eval.batched`` and
+    ``eval.same_initial_states`` and more than one episode, else ``None`` (the episodes run one after another on
+    the evaluation env: without common initial states, episode k starts where the env's own sequence is)."""
+    seeds = eval_seeds(cfg, cfg.eval.episodes)
+    if not cfg.eval.get("batched", False) or seeds is None or len(seeds) < 2:
+        return None
+    return EpisodeBatch(make, seeds)
 
 
 def episode_seeds(seed: int, episodes: int) -> list[int]:
@@ -93,12 +168,13 @@ def value_calibration(crail: CRAIL, rollouts: dict[str, list[TensorDictBase]], g
 
 
 def evaluate_all(crail: CRAIL, env: Any, cfg: DictConfig, videos: EvalVideos | None = None,
-                 step: int = 0) -> tuple[dict[str, float], dict[str, dict]]:
+                 step: int = 0, batch: EpisodeBatch | None = None) -> tuple[dict[str, float], dict[str, dict]]:
     """The mean returns of every module alone (greedy), the mixture greedy (``mixture``: the top-weighted
     module's mean action) and the mixture stochastic (``mixture_stochastic``: pi_bar itself), and every
     module's ``value_calibration``. With ``eval.stochastic_modules``, also every module alone acting with
     its stochastic policy (``<module>/stochastic``), the policy that pi_bar samples. With ``videos``, the
-    first episode of the mixture (and of every module, ``eval.video_modules``) is recorded."""
+    first episode of the mixture (and of every module, ``eval.video_modules``) is recorded. With ``batch``
+    (:func:`make_episode_batch`), every policy's episodes run side by side."""
     n, steps = cfg.eval.episodes, cfg.eval.max_episode_steps
     single = len(crail.modules) == 1  # one module: the greedy mixture is that module, evaluated here
 
@@ -107,15 +183,16 @@ def evaluate_all(crail: CRAIL, env: Any, cfg: DictConfig, videos: EvalVideos | N
             return None
         return functools.partial(videos.record, name, step, MIXTURE if single else name)
     seeds = eval_seeds(cfg, n)  # eval.same_initial_states: every policy below starts from the same states
-    episodes = {name: eval_rollouts(m.actor, env, n, steps, record=record(name), seeds=seeds)
+    episodes = {name: eval_rollouts(m.actor, env, n, steps, record=record(name), seeds=seeds, batch=batch)
                 for name, m in crail.modules.items()}
     out = {name: mean_return(eps) for name, eps in episodes.items()}
     out[MIXTURE] = (next(iter(out.values())) if single
-                    else evaluate(crail.mixture, env, n, steps, record=record(MIXTURE), seeds=seeds))
-    out[MIXTURE_STOCHASTIC] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM, seeds=seeds)
+                    else evaluate(crail.mixture, env, n, steps, record=record(MIXTURE), seeds=seeds, batch=batch))
+    out[MIXTURE_STOCHASTIC] = evaluate(crail.mixture, env, n, steps, ExplorationType.RANDOM, seeds=seeds, batch=batch)
     if cfg.eval.stochastic_modules:
         for name, m in crail.modules.items():
-            out[f"{name}/stochastic"] = evaluate(m.actor, env, n, steps, ExplorationType.RANDOM, seeds=seeds)
+            out[f"{name}/stochastic"] = evaluate(m.actor, env, n, steps, ExplorationType.RANDOM, seeds=seeds,
+                                                 batch=batch)
     return out, value_calibration(crail, episodes, cfg.agent.gamma)
 
 

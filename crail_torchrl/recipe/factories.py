@@ -25,7 +25,7 @@ from crail_torchrl.ray_local import init_ray
 from crail_torchrl.recipe.config import episode_steps, learner_groups, module_approximators, learner_placement
 
 __all__ = [
-    "build", "env_makers", "make_collect_env", "make_collector", "make_fixed_controllers", "make_learners",
+    "build", "env_makers", "make_collect_env", "make_collector", "make_eval_env", "make_fixed_controllers", "make_learners",
     "replay_factory", "set_torch_options", "storage_layout", "window_buffer",
 ]
 
@@ -104,16 +104,24 @@ def env_makers(cfg: DictConfig, count: int, max_episode_steps: int | None, prime
 
 
 # ----------------------------------------------------------------------------- everything a run starts with
+def make_eval_env(cfg: DictConfig, primer: Any = None) -> Any:
+    """The run's evaluation env (seeded ``seed + 1000``, episodes of ``eval.max_episode_steps``), with its own copy
+    of the mixture's ``primer`` (``crail.mixture.make_tensordict_primer()``); each call builds a new one."""
+    env = make_env(cfg.env.task, cfg.env.backend, seed=cfg.seed + 1000, max_episode_steps=cfg.eval.max_episode_steps)
+    if primer is not None:
+        env.append_transform(primer.clone())
+    return env
+
+
 def build(cfg: DictConfig) -> tuple[Any, Any, CRAIL, Any, Any]:
     """The envs, the learner and the two views of the replay buffer: ``(env, eval_env, crail, transitions, sequences)``."""
     steps = episode_steps(cfg)  # Alg. 2 (episodic) runs episodes of T steps; stepwise runs keep the task's own limit
     env = make_env(cfg.env.task, cfg.env.backend, seed=cfg.seed, max_episode_steps=steps)
-    eval_env = make_env(cfg.env.task, cfg.env.backend, seed=cfg.seed + 1000, max_episode_steps=cfg.eval.max_episode_steps)
     crail = make_crail(cfg, env)
     primer = crail.mixture.make_tensordict_primer()
+    eval_env = make_eval_env(cfg, primer)
     if primer is not None:
         env.append_transform(primer)
-        eval_env.append_transform(primer.clone())
     env = make_collect_env(cfg, env, steps, primer)
     transitions, sequences = replay_factory(cfg, crail)()
     return env, eval_env, crail, transitions, sequences

@@ -15,6 +15,7 @@ resumes it from its checkpoint) and :meth:`Training.train` reads top to bottom::
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import time
 import warnings
@@ -34,8 +35,12 @@ from crail_torchrl.learner.checkpoint import checkpoint_info, find_checkpoint, r
 from crail_torchrl.learner.run_lock import hold_run_folder
 from crail_torchrl.modules import UniformRandomPolicy
 from crail_torchrl.recipe.config import episode_steps, make_schedule, mass_change_frame, out_of_time
-from crail_torchrl.recipe.evaluation import evaluate_all, final_weights, log_evaluation, make_eval_videos, run_baselines
-from crail_torchrl.recipe.factories import build, env_makers, make_collector, make_learners, set_torch_options, window_buffer
+from crail_torchrl.recipe.evaluation import (
+    evaluate_all, final_weights, log_evaluation, make_episode_batch, make_eval_videos, run_baselines,
+)
+from crail_torchrl.recipe.factories import (
+    build, env_makers, make_collector, make_eval_env, make_learners, set_torch_options, window_buffer,
+)
 from crail_torchrl.recipe.logs import (
     CALIBRATION_FRAMES, CHECKPOINT, EPISODE_RETURN, FIGURES, FPS, LOGS, MASS_SCALE, MIXTURE, MIXTURE_STOCHASTIC, SECONDS,
     RunLogger, calibration_key, learner_version_key, log_module_change, loss_key, mixing_value_key, scalars_dir,
@@ -69,6 +74,8 @@ class Training:
         warnings.filterwarnings("ignore", category=DeprecationWarning, module="torchrl|tensordict")  # theirs, not ours
         self.env, self.eval_env, self.crail, self.transitions, self.sequences = build(cfg)
         self.windows = window_buffer(cfg, self.crail, self.transitions)  # the arbiter's n-step windows, or None
+        # eval.batched: the evaluation episodes of one policy side by side, from the same initial states
+        self.eval_batch = make_episode_batch(cfg, functools.partial(make_eval_env, cfg, self.crail.mixture.make_tensordict_primer()))
         self.modules = list(self.crail.modules)
         meta = {"label": cfg.experiment.name, "experiment": cfg.experiment.name, "task": cfg.env.task,
                 "task_id": self.env.task_id, "backend": cfg.env.backend, "seed": cfg.seed, "modules": self.modules}
@@ -130,7 +137,7 @@ class Training:
 
     def apply_mass_change(self) -> None:
         """Section 4.2: one body's mass scaled, in the training and the evaluation env."""
-        for env in (self.env, self.eval_env):
+        for env in (self.env, self.eval_env, *(self.eval_batch.envs if self.eval_batch is not None else [])):
             scale_body_mass(env, self.cfg.mass_change.body, self.cfg.mass_change.scale)
         self.counters["mass_changed"] = True
 
@@ -317,7 +324,7 @@ class Training:
         step, counters, cfg = self.counters["frames"], self.counters, self.cfg
         if step >= counters["next_eval"] and cfg.eval.episodes > 0:
             with learners_paused(self.learners):
-                self.latest_eval, calibration = evaluate_all(self.crail, self.eval_env, cfg, self.videos, step)
+                self.latest_eval, calibration = evaluate_all(self.crail, self.eval_env, cfg, self.videos, step, self.eval_batch)
             log_evaluation(self.logger, self.latest_eval, calibration, step)
             counters["next_eval"] = (step // cfg.eval.every_frames + 1) * cfg.eval.every_frames
             counters["last_eval"] = step
@@ -337,7 +344,7 @@ class Training:
         if self.learners is not None:
             self.learners.close()  # the workers' final states (parameters, optimisers, update counts) into crail
         if cfg.eval.episodes > 0 and counters.get("last_eval") != counters["frames"]:
-            self.latest_eval, calibration = evaluate_all(self.crail, self.eval_env, cfg, self.videos, counters["frames"])
+            self.latest_eval, calibration = evaluate_all(self.crail, self.eval_env, cfg, self.videos, counters["frames"], self.eval_batch)
             log_evaluation(self.logger, self.latest_eval, calibration, counters["frames"])
             counters["last_eval"] = counters["frames"]
         save_checkpoint(self.run_dir, self.crail, self.transitions, counters, self.latest_eval)
@@ -352,6 +359,8 @@ class Training:
         written = [] if self.videos is None else [str(p) for p in self.videos.written]
         if self.videos is not None:
             self.videos.close()
+        if self.eval_batch is not None:
+            self.eval_batch.close()
         self.logger.close()
         return {"eval": self.latest_eval, "weights": weights, "frames": counters["frames"], "figures": figures,
                 "baselines": baselines, "videos": written}

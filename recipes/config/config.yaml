@@ -127,6 +127,9 @@ eval:
   max_episode_steps: 1000
   same_initial_states: false # true: episode i of every policy of every evaluation starts from one seeded state (the
                              # like-for-like protocol, docs/results.md); false: the evaluation env's own sequence
+  batched: true              # with same_initial_states: each policy's episodes run side by side (one env copy per
+                             # episode, torchrl's SerialEnv; greedy returns equal up to float rounding); false: one
+                             # after another on the evaluation env
   stochastic_modules: false  # also every module alone with its stochastic policy (eval/<module>/return_stochastic),
                              # the counterpart of the stochastic mixture; doubles the modules' evaluation time
   video: false               # a video of the first episode of every evaluation of the mixture (greedy), with the
