@@ -676,3 +676,31 @@ def test_no_entropy_mixing_value_leaves_out_the_entropy_bonus():
     torch.testing.assert_close(loss.state_value(data), torch.full((N, 1), 0.7 - alpha * h / 0.1))
     soft(data)
     torch.testing.assert_close(soft.state_value(data), torch.full((N, 1), 0.7))  # the paper's soft V keeps it
+
+
+def test_bc_relative_divides_the_policy_term_by_the_mean_abs_q():
+    """TD3+BC's weighting: with every Q at -3 (a zeroed network whose output bias is -3), the policy term of
+    bc_relative=True is the plain one divided by 3 (q_scale = |-3|), its actor gradient too, and the BC term is
+    unchanged."""
+    data = add_bc_targets(transitions(), make_actor("NN", "stochastic", OBS, SPEC), keys=SACBCLoss.default_keys())
+    outs = {}
+    for relative in (False, True):
+        torch.manual_seed(0)
+        loss = SACBCLoss(make_actor("NN", "stochastic", OBS, SPEC), make_critic("NN", "Q", OBS, ACT), num_qvalue_nets=1,
+                         bc_coef=0.5, bc_relative=relative)
+        with torch.no_grad():
+            for key, p in loss.qvalue_network_params.flatten_keys(".").items():
+                p.zero_()
+                if key.endswith("bias") and p.numel() == 1:
+                    p.fill_(-3.0)
+        torch.manual_seed(1)
+        out = loss(data.clone())
+        actor = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+        outs[relative] = (out, torch.autograd.grad(out["loss_actor"], actor))
+    (plain, g_plain), (relative, g_rel) = outs[False], outs[True]
+    assert "q_scale" not in plain.keys() and relative["q_scale"].item() == 3.0
+    assert torch.allclose(relative["loss_actor"] * 3, plain["loss_actor"], rtol=1e-6, atol=1e-6)
+    assert all(torch.allclose(a * 3, b, rtol=1e-5, atol=1e-7) for a, b in zip(g_rel, g_plain))
+    assert torch.equal(relative["loss_bc"], plain["loss_bc"])
+    with pytest.raises(TypeError, match="bc_relative must be True or False, got 'yes'"):
+        SACBCLoss(make_actor("NN", "stochastic", OBS, SPEC), make_critic("NN", "Q", OBS, ACT), bc_relative="yes")

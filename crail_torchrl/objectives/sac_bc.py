@@ -36,6 +36,10 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
     - ``loss_actor`` (Eq. 15): ``E[alpha log pi(u|x) - min_j Q_j(x,u)]``, ``u ~ pi`` reparameterised.
     - ``loss_bc`` (Eq. 16): ``bc_coef * KL(pi_bar(.|x) || pi(.|x))``, ``u ~ pi_bar`` at replay
       states. ``loss_actor + loss_bc`` is Eq. 17. It reuses the actor's pass of ``loss_actor``.
+      With ``bc_relative=True``, ``loss_actor`` is divided by the batch's mean ``|min_j Q_j(x,u)|``
+      (held fixed, ``q_scale``), as torchrl's ``TD3BCLoss`` weighs its policy term, so that ``bc_coef``
+      weighs the KL against a policy term of unit scale whatever the returns' scale (TD3+BC's
+      ``alpha`` of 2.5 is ``bc_coef = 0.4``); a deviation from Eq. 17, which weighs them as they are.
     - ``loss_alpha``: the temperature loss ``-log alpha (log pi + target_entropy)``
       (the paper fixes alpha; pass ``fixed_alpha=True`` to do the same).
 
@@ -72,6 +76,8 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         bc_coef (float): eta >= 0 (Eq. 17). Defaults to 0.
             A registered buffer, schedulable in torchrl's way (``_schedulable_buffers``):
             ``loss.bc_coef = 0.05`` writes it in place, and ``state_dict`` saves it.
+        bc_relative (bool): divide the policy term by its batch's mean ``|Q|`` (above). Defaults to ``False``
+            (Eq. 17).
         The BC targets are read from the batch (``tensor_keys.bc_action``; ``add_bc_targets``).
 
     Examples:
@@ -156,8 +162,12 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         gamma: float = 0.99,
         mixing_value: str = "soft",
         bc_coef: float = 0.0,
+        bc_relative: bool = False,
     ) -> None:
         super().__init__()
+        if not isinstance(bc_relative, bool):
+            raise TypeError(f"bc_relative must be True or False, got {bc_relative!r}.")
+        self.bc_relative = bc_relative
         if int(num_qvalue_nets) < 1:
             raise ValueError(f"num_qvalue_nets must be >= 1, got {num_qvalue_nets!r}.")
         if mixing_value not in MIXING_VALUES:
@@ -215,6 +225,8 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
         keys = ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
         if self.version == 1:
             keys.append("loss_value")
+        if self.bc_relative:
+            keys.append("q_scale")
         return keys + ["loss_bc", "bc_kl", "bc_cross_entropy"]
 
     # ------------------------------------------------------------ pieces
@@ -324,6 +336,9 @@ class SACBCLoss(BoundNetworks, OneStepTarget, CheckedInputs, BehaviourCloningMix
             a, log_prob = tanh_normal_rsample(*dist_params)
         min_q = self._q(self.qvalue_network_params.detach(), q_obs, a).min(0)[0]
         out["loss_actor"] = (alpha * log_prob - min_q).mean()
+        if self.bc_relative:  # TD3+BC's lambda: the policy term at unit scale, so bc_coef is free of the returns' scale
+            out["q_scale"] = min_q.detach().abs().mean().clamp_min(1e-6)
+            out["loss_actor"] = out["loss_actor"] / out["q_scale"]
         log_prob = log_prob.detach()
         out["loss_alpha"] = (-self.log_alpha * (log_prob + self.target_entropy)).mean()
         out["alpha"] = alpha

@@ -225,6 +225,7 @@ SCHEMA: dict[str, Check] = {
     "agent.beta": number(),
     "agent.hold_steps": positive_int(),
     "agent.bc_coef": number(),
+    "agent.bc_relative": boolean(),
     "agent.bc_states": nullable(positive_int(), "every state", "a positive integer"),
     "agent.gamma": number(0.0, below=1.0, closed=True),
     "agent.tau": number(0.0, strict=True, below=1.0, closed=True),

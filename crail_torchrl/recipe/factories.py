@@ -64,7 +64,8 @@ def make_crail(cfg: DictConfig, env: Any) -> CRAIL:
         beta=agent.beta, bc_coef=exp.bc_coef, mode=exp.mode, hold_steps=agent.hold_steps, gamma=agent.gamma, tau=agent.tau,
         seq_len=agent.seq_len, exploration_scale=agent.exploration_scale,
         lr={str(key).replace("_", "-"): value for key, value in agent.lr.items()},
-        sac_kwargs={"num_qvalue_nets": agent.num_qvalue_nets}, mixing_value=agent.mixing_value,
+        sac_kwargs={"num_qvalue_nets": agent.num_qvalue_nets, "bc_relative": agent.bc_relative},
+        sac2_kwargs={"bc_relative": agent.bc_relative}, mixing_value=agent.mixing_value,
         mixing_source=agent.mixing_source, arbiter_kwargs=cast(dict, OmegaConf.to_container(agent.arbiter)),
         reinforce_kwargs={"weighting": exp.weighting, "truncation": agent.truncation, "value_loss": exp.value_loss},
         max_grad_norm=({str(key).replace("_", "-"): value for key, value in agent.max_grad_norm.items()}

@@ -20,6 +20,8 @@ agent:
   hold_steps: 1              # stepwise experiments: a selected module acts this many steps before the next
                              # selection (1: every step, Alg. 1; more keeps a stateful controller's gait whole)
   bc_coef: 0.1               # eta, weight of the behaviour-cloning KL (Eq. 6, 17); 0 = CLIS
+  bc_relative: false         # true: SAC modules' policy term divided by its batch's mean |Q|, as torchrl's TD3BCLoss,
+                             # so bc_coef weighs the KL against a term of unit scale (docs/losses.md); false: Eq. 17
   bc_states: null            # estimate the BC KL at most at this many states of each batch (null: every
                              # state, the paper's; 256 cuts the mixture's sample of a 1,200-step sequence batch)
   gamma: 0.99                # discount
