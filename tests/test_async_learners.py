@@ -116,10 +116,10 @@ def test_async_recipe_on_processes_checkpoints_and_resumes(tmp_path, monkeypatch
     run_dir = tmp_path / "run"
     evaluate_all = recipe.evaluate_all
 
-    def interrupted(crail, env, cfg, videos=None, step=0):  # the run dies after its checkpoint at frame 100
+    def interrupted(crail, env, cfg, videos=None, step=0, batch=None):  # the run dies after its checkpoint at frame 100
         if step >= 200:
             raise Interrupted
-        return evaluate_all(crail, env, cfg, videos, step)
+        return evaluate_all(crail, env, cfg, videos, step, batch)
 
     monkeypatch.setattr(loop, "evaluate_all", interrupted)
     with pytest.raises(Interrupted):
