@@ -82,7 +82,7 @@ class EpisodeBatch:
         with set_exploration_type(exploration):
             out = self.env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True)
         done = out.get(("next", "done")).reshape(out.shape)  # [episodes, steps]; steps after an end repeat it
-        ends = torch.where(done.any(-1), done.long().argmax(-1) + 1, torch.full_like(done[:, 0], out.shape[1], dtype=torch.long))
+        ends = torch.where(done.any(-1), done.long().argmax(-1) + 1, out.shape[1])  # the first end, or the last step
         return [out[k, : int(ends[k])] for k in range(len(self.seeds))]
 
     def close(self) -> None:
