@@ -41,9 +41,7 @@ import csv
 import functools
 import re
 import statistics
-import subprocess
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -51,6 +49,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
+from jobs import Job, run_jobs  # noqa: E402
 RUNS = ROOT / "runs" / "prior"
 DOCS = ROOT / "docs" / "prior"
 TASKS = {"gymnasium": "HalfCheetah-v5", "dm_control": "cheetah-run"}
@@ -164,29 +163,9 @@ def sweep(args) -> list[str]:
         raise SystemExit(f"the stock side needs a checkout of pytorch/rl: no sota-implementations/sac under "
                          f"--rl-repo {args.rl_repo!r} (or leave stock out of --sides)")
     logs = Path(args.runs) / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    queue = [(side, seed) for seed in args.seeds for side in args.sides]
-    running: dict[tuple[str, int], subprocess.Popen] = {}
-    failed = []
-    while queue or running:
-        while queue and len(running) < args.jobs:
-            side, seed = queue.pop(0)
-            if finished(args, side, seed):
-                print(f"{side} s{seed}: finished before, skipped", flush=True)
-                continue
-            log = logs / f"{side}_s{seed}.log"
-            print(f"{side} s{seed}: started, output in {log}", flush=True)
-            with log.open("a") as out:
-                running[side, seed] = subprocess.Popen(side_command(args, side, seed), stdout=out,
-                                                       stderr=subprocess.STDOUT)
-        for job, proc in list(running.items()):
-            if proc.poll() is not None:
-                del running[job]
-                status = "done" if proc.returncode == 0 else f"failed (rc {proc.returncode})"
-                print(f"{job[0]} s{job[1]}: {status}", flush=True)
-                if proc.returncode != 0:
-                    failed.append(f"{job[0]} s{job[1]} (see {logs / f'{job[0]}_s{job[1]}.log'})")
-        time.sleep(0.2)
+    jobs = [Job(f"{side} s{seed}", side_command(args, side, seed), logs / f"{side}_s{seed}.log",
+                functools.partial(finished, args, side, seed)) for seed in args.seeds for side in args.sides]
+    failed = run_jobs(jobs, args.jobs)
     args.runs_to_report = []
     report(args)
     if failed:

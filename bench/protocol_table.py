@@ -65,6 +65,19 @@ def table(runs: list[Path], start: float, end: float, wanted: list[str] | None) 
     return rows
 
 
+def markdown(rows: list[dict], start: float, end: float) -> list[str]:
+    """The rows of :func:`table` as a markdown table, with the line that defines its columns."""
+    lines = [f"AUC = mean of the evaluations from {start:.0f} to {end:.0f} frames; final = the evaluation at {end:.0f}",
+             "| run | policy | AUC by seed | AUC mean (min to max) | final mean (min to max) |", "|---|---|---|---|---|"]
+    for r in rows:
+        aucs, finals = list(r["aucs"].values()), list(r["finals"].values())
+        by_seed = ", ".join(f"s{s} {v:.0f}" for s, v in r["aucs"].items())
+        note = f" (no {end:.0f} evaluation yet: seeds {r['missing']})" if r["missing"] else ""
+        lines.append(f"| {r['group']} | {r['policy']} | {by_seed}{note} | {mean(aucs):.0f} ({min(aucs):.0f} to "
+                     f"{max(aucs):.0f}) | {mean(finals):.0f} ({min(finals):.0f} to {max(finals):.0f}) |")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path)
@@ -72,17 +85,7 @@ def main() -> None:
     parser.add_argument("--to", dest="end", type=float, default=20_000)
     parser.add_argument("--policies", nargs="*", default=None, help="only these policies (default: all)")
     args = parser.parse_args()
-    rows = table(args.runs, args.start, args.end, args.policies)
-    print(f"AUC = mean of the evaluations from {args.start:.0f} to {args.end:.0f} frames; "
-          f"final = the evaluation at {args.end:.0f}")
-    print("| run | policy | AUC by seed | AUC mean (min to max) | final mean (min to max) |")
-    print("|---|---|---|---|---|")
-    for r in rows:
-        aucs, finals = list(r["aucs"].values()), list(r["finals"].values())
-        by_seed = ", ".join(f"s{s} {v:.0f}" for s, v in r["aucs"].items())
-        note = f" (no {args.end:.0f} evaluation yet: seeds {r['missing']})" if r["missing"] else ""
-        print(f"| {r['group']} | {r['policy']} | {by_seed}{note} | {mean(aucs):.0f} ({min(aucs):.0f} to {max(aucs):.0f}) "
-              f"| {mean(finals):.0f} ({min(finals):.0f} to {max(finals):.0f}) |")
+    print("\n".join(markdown(table(args.runs, args.start, args.end, args.policies), args.start, args.end)))
 
 
 if __name__ == "__main__":
