@@ -15,7 +15,8 @@ and ``bench/rank_agreement.py`` group by.
 - ``report``: the table of every policy's AUC over seeds (``bench/protocol_table.py``) and the protocol's
   targets, computed from the runs' CSVs: pi_bar of ``--primary`` against the best module alone (stochastic),
   CLIS and Eq. 2; its greedy mixture against the best module of its own run at the last evaluation; the rank
-  agreement of its weights (and Eq. 2's) from ``--rank-from`` frames.
+  agreement of its weights (and Eq. 2's) from ``--rank-from`` frames; with ``--figure``, each mixture run's
+  weights beside its modules' returns (``bench/rank_agreement.py``).
 
     python bench/protocol.py list
     python bench/protocol.py sweep --task HalfCheetah-v5 --seeds 0 1 2 --jobs 2 --export docs/protocol
@@ -41,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 from jobs import Job, run_jobs  # noqa: E402
 from protocol_table import markdown, table  # noqa: E402
-from rank_agreement import agreement  # noqa: E402
+from rank_agreement import agreement, figure  # noqa: E402
 
 ARBITER = ["agent.mixing_source=arbiter", "agent.arbiter.scale=gap", "agent.beta=6.0"]  # the scale-free beta 6
 MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "reinforce-rbf", "sac2-nn256")
@@ -190,6 +191,10 @@ def report(folders: list[Path], args) -> None:
         raise SystemExit(f"no run folders of {args.task} under {[str(f) for f in folders]}")
     print("\n".join(markdown(table(runs, args.every, args.frames, None), args.every, args.frames)))
     print("\n".join(targets(runs, table(runs, args.every, args.frames, None), args)))
+    if args.figure is not None:  # each mixture run's weights beside its modules' returns
+        for run in runs:
+            if len(json.loads((run / "run.json").read_text())["modules"]) > 1:
+                print(f"figure: {figure(run, args.figure, 'greedy')}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -211,6 +216,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--runs", default="runs/protocol", help="where the runs live")
     parser.add_argument("--export", default=None, help="sweep: copy each finished run's summary here")
     parser.add_argument("--primary", default="crail_arbiter_gap_b6", help="report: the configuration the targets are about")
+    parser.add_argument("--figure", type=Path, default=None,
+                        help="report: a folder for each mixture run's weights beside its modules' returns")
     parser.add_argument("--rank-from", type=int, default=None, help="report: first evaluation of the rank agreement "
                         "(default: half of --frames)")
     args = parser.parse_args(argv)

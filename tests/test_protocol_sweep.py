@@ -44,7 +44,7 @@ def test_sweep_runs_resumes_exports_and_reports_from_the_csvs(tmp_path):
     rerun = run("sweep", *args, "--", *RECIPE_TINY).stdout
     assert f"{mixture}: finished before, skipped" in rerun and f"{alone}: finished before, skipped" in rerun, rerun
     # the report, by hand from the exported CSVs: AUC = mean of the evaluations at 20 and 40 frames
-    report = run("report", str(docs), *TINY, "--seeds", "0").stdout
+    report = run("report", str(docs), *TINY, "--seeds", "0", "--figure", str(tmp_path / "figures")).stdout
     ev = docs / mixture / "logs" / "scalars" / "eval"
     pi_bar = curve(ev / "mixture_stochastic" / "return.csv")
     auc = (pi_bar[20] + pi_bar[40]) / 2
@@ -61,6 +61,9 @@ def test_sweep_runs_resumes_exports_and_reports_from_the_csvs(tmp_path):
     assert f"{mixture}: greedy mixture {greedy:.0f} at 40, its best module {best} {top:.0f}" in report
     assert f"within 100 of its run's best module at 40: {int(greedy >= top - 100)} of 1 run(s)" in report
     assert "rank agreement from 20 frames, crail_arbiter_gap_b6: mean" in report
+    # a figure for the mixture run, none for the module alone
+    assert (tmp_path / "figures" / f"rank_{mixture}.png").read_bytes()[:4] == b"\x89PNG"
+    assert not (tmp_path / "figures" / f"rank_{alone}.png").exists()
 
 
 def test_unknown_configuration_is_refused_with_the_valid_ones(tmp_path):
