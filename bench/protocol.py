@@ -8,10 +8,11 @@ and ``bench/rank_agreement.py`` group by.
 
 - ``list``: the configurations and their overrides.
 - ``sweep``: every ``--configs`` x ``--seeds`` (seed by seed, in order), ``--jobs`` runs at a time, one thread
-  each, each run's output in ``<runs>/logs/``. A finished run (its ``baselines.json``) is skipped, an
-  interrupted one resumes from its checkpoint; with ``--export``, each finished run's summary (evaluations,
-  weights, mixing values and train scalars, without its checkpoint, losses or timings) is copied there. Then
-  ``report``. Hydra overrides after ``--`` go to every run.
+  each, each run's output in ``<runs>/logs/``. A finished run (its ``baselines.json``, in its folder or in
+  its summary under ``--export``) is skipped, an interrupted one resumes from its checkpoint; with
+  ``--export``, each finished run's summary (evaluations, weights, mixing values and train scalars, without
+  its checkpoint, losses or timings) is copied there. Then ``report``. Hydra overrides after ``--`` go to
+  every run.
 - ``report``: the table of every policy's AUC over seeds (``bench/protocol_table.py``) and the protocol's
   targets, computed from the runs' CSVs: pi_bar of ``--primary`` against the best module alone (stochastic),
   CLIS and Eq. 2; its greedy mixture against the best module of its own run at the last evaluation; the rank
@@ -91,10 +92,13 @@ def export(run: Path, dest: Path) -> Path:
 
 
 def finished_and_exported(args, config: str, seed: int) -> bool:
+    """Whether the run has finished, here or as a summary under ``--export`` (a run of another machine, whose
+    folder is not here); copies a finished run's summary there if it is not yet."""
     run = Path(args.runs) / folder_name(config, args.task, seed)
+    exported = args.export is not None and (Path(args.export) / run.name / FINISHED).is_file()
     if not (run / FINISHED).is_file():
-        return False
-    if args.export and not (Path(args.export) / run.name / FINISHED).is_file():
+        return exported
+    if args.export and not exported:
         print(f"{run.name}: summary copied to {export(run, Path(args.export))}", flush=True)
     return True
 

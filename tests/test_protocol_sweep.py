@@ -43,6 +43,10 @@ def test_sweep_runs_resumes_exports_and_reports_from_the_csvs(tmp_path):
         assert (exported / "logs" / "scalars" / "weights").is_dir()
     rerun = run("sweep", *args, "--", *RECIPE_TINY).stdout
     assert f"{mixture}: finished before, skipped" in rerun and f"{alone}: finished before, skipped" in rerun, rerun
+    # another machine: no run folders, the summaries under --export
+    elsewhere = run("sweep", *args[:-1], str(tmp_path / "new_runs"), "--export", str(docs), "--", *RECIPE_TINY).stdout
+    assert f"{mixture}: finished before, skipped" in elsewhere and f"{alone}: finished before, skipped" in elsewhere
+    assert not (tmp_path / "new_runs" / mixture).exists()
     # the report, by hand from the exported CSVs: AUC = mean of the evaluations at 20 and 40 frames
     report = run("report", str(docs), *TINY, "--seeds", "0", "--figure", str(tmp_path / "figures")).stdout
     ev = docs / mixture / "logs" / "scalars" / "eval"
