@@ -1,7 +1,8 @@
 """Processes of a sweep, a few at a time: each job is one command with its own log, one core each.
 
 A job whose ``finished`` test holds when its turn comes is skipped, so a sweep run again after an
-interruption starts only what is left (the recipe's runs resume from their checkpoints on their own).
+interruption starts only what is left (the recipe's runs resume from their checkpoints on their own);
+``on_success`` runs when a job's process exits with status 0.
 """
 from __future__ import annotations
 
@@ -12,12 +13,20 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
+def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
+    """``(arguments, overrides)``: a script's command line split at ``--``, the hydra overrides after it."""
+    if "--" not in argv:
+        return list(argv), []
+    return argv[:argv.index("--")], argv[argv.index("--") + 1:]
+
+
 @dataclass
 class Job:
     name: str
     command: list[str]
     log: Path
     finished: Callable[[], bool]
+    on_success: Callable[[], object] | None = None
 
 
 def run_jobs(jobs: list[Job], at_once: int, poll_s: float = 0.2) -> list[str]:
@@ -42,5 +51,7 @@ def run_jobs(jobs: list[Job], at_once: int, poll_s: float = 0.2) -> list[str]:
                 print(f"{name}: {'done' if proc.returncode == 0 else f'failed (rc {proc.returncode})'}", flush=True)
                 if proc.returncode != 0:
                     failed.append(f"{name} (see {job.log})")
+                elif job.on_success is not None:
+                    job.on_success()
         time.sleep(poll_s)
     return failed

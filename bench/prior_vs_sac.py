@@ -49,7 +49,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-from jobs import Job, run_jobs  # noqa: E402
+from jobs import Job, run_jobs, split_overrides  # noqa: E402
 RUNS = ROOT / "runs" / "prior"
 DOCS = ROOT / "docs" / "prior"
 TASKS = {"gymnasium": "HalfCheetah-v5", "dm_control": "cheetah-run"}
@@ -325,9 +325,7 @@ def figure(curves: dict, path: str, task: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    overrides = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
+    argv, overrides = split_overrides(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("side", choices=["mixture", "alone", "stock", "report", "sweep"])
     parser.add_argument("runs_to_report", nargs="*", help="report: run folders (default: every one under --runs)")

@@ -41,7 +41,7 @@ from statistics import mean
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-from jobs import Job, run_jobs  # noqa: E402
+from jobs import Job, run_jobs, split_overrides  # noqa: E402
 from protocol_table import markdown, table  # noqa: E402
 from rank_agreement import agreement, figure  # noqa: E402
 
@@ -107,13 +107,12 @@ def sweep(args) -> list[str]:
     """Every configuration of every seed, ``--jobs`` at a time, each run's summary exported as it finishes;
     then the report. Returns the failed runs."""
     logs = Path(args.runs) / "logs"
-    jobs = [Job(folder_name(config, args.task, seed), run_command(args, config, seed),
-                logs / f"{folder_name(config, args.task, seed)}.log", functools.partial(finished_and_exported, args, config, seed))
-            for seed in args.seeds for config in args.configs]
+    jobs = []
+    for seed in args.seeds:
+        for config in args.configs:
+            name, finished = folder_name(config, args.task, seed), functools.partial(finished_and_exported, args, config, seed)
+            jobs.append(Job(name, run_command(args, config, seed), logs / f"{name}.log", finished, on_success=finished))
     failed = run_jobs(jobs, args.jobs)
-    for config in args.configs:  # the last runs finished after their turn
-        for seed in args.seeds:
-            finished_and_exported(args, config, seed)
     report([Path(args.export or args.runs)], args)
     if failed:
         print(f"failed: {', '.join(failed)}", flush=True)
@@ -193,8 +192,9 @@ def report(folders: list[Path], args) -> None:
     runs = task_runs(folders, args.task)
     if not runs:
         raise SystemExit(f"no run folders of {args.task} under {[str(f) for f in folders]}")
-    print("\n".join(markdown(table(runs, args.every, args.frames, None), args.every, args.frames)))
-    print("\n".join(targets(runs, table(runs, args.every, args.frames, None), args)))
+    rows = table(runs, args.every, args.frames, None)
+    print("\n".join(markdown(rows, args.every, args.frames)))
+    print("\n".join(targets(runs, rows, args)))
     if args.figure is not None:  # each mixture run's weights beside its modules' returns
         for run in runs:
             if len(json.loads((run / "run.json").read_text())["modules"]) > 1:
@@ -202,9 +202,7 @@ def report(folders: list[Path], args) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    overrides = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
+    argv, overrides = split_overrides(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("command", choices=["list", "sweep", "report"])
     parser.add_argument("folders", nargs="*", type=Path, help="report: run folders or folders of them (default: --runs)")
