@@ -117,7 +117,60 @@ def test_cpg_sac_recipe_with_an_n_step_arbiter(tmp_path):
     assert logged, "the arbiter logged no loss"
 
 
+def test_recent_windows_start_among_the_newest_stored_steps():
+    """EpisodeWindowSampler(recent=R): every window's first step is one of the last R stored steps (the last T
+    while R < T), counted by hand on a storage of 100 steps of one episode; a wrapped storage is refused."""
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from crail_torchrl.learner import EpisodeWindowSampler
+
+    def buffer(recent, capacity=1000):
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), sampler=EpisodeWindowSampler(5, recent=recent),
+                                    batch_size=5 * 400)
+        rb.extend(TensorDict({"x": torch.arange(100), ("collector", "traj_ids"): torch.zeros(100, dtype=torch.long),
+                              ("next", "done"): torch.zeros(100, 1, dtype=torch.bool)}, [100]))
+        return rb
+
+    torch.manual_seed(0)
+    starts = buffer(20).sample().reshape(400, 5)["x"][:, 0]
+    assert starts.min() == 80 and starts.max() == 95  # the last 20 steps, of which windows of 5 fit from 80 to 95
+    assert set(buffer(3).sample().reshape(400, 5)["x"][:, 0].tolist()) == {95}  # fewer than T recent: the last window
+    assert buffer(0).sample().reshape(400, 5)["x"][:, 0].min() < 20  # 0: the whole storage
+    with pytest.raises(RuntimeError, match="recent=20: the storage is full .* wrapped"):
+        buffer(20, capacity=100).sample()
+    with pytest.raises(ValueError, match="recent must be >= 0.*-1"):
+        EpisodeWindowSampler(5, recent=-1)
+
+
+def test_recent_arbiter_windows_in_the_recipe(tmp_path):
+    """agent.arbiter.recent_frames reaches the arbiter's window sampler, and the run trains and checkpoints."""
+    with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[
+            f"run_dir={tmp_path}", *TINY, "collector.updates_per_frame=0.25", "experiment=cpg_sac",
+            "agent.mixing_source=arbiter", "agent.arbiter.n_steps=5", "agent.arbiter.recent_frames=15"])
+    training = recipe.Training(cfg, {})
+    assert training.windows.sampler.recent == 15 and training.crail.arbiter_recent == 15
+    training.train()
+    assert training.finish()["frames"] == 40
+    logged = [p for p in (tmp_path / "logs" / "scalars" / "loss").rglob("*.csv") if "arbiter" in str(p)]
+    assert logged, "the arbiter logged no loss"
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"recent_frames": 100}, "recent_frames=100 .* n_steps=1 trains on single transitions"),
+    ({"recent_frames": -1, "n_steps": 5}, "recent_frames must be an integer >= 0.*-1"),
+])
+def test_recent_frames_without_windows_is_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        CRAIL.build(["sac2-nn256"], 17, make_env("HalfCheetah-v5").full_action_spec["action"], mixing_source="arbiter",
+                    arbiter_kwargs=kwargs)
+
+
 @pytest.mark.parametrize("overrides,message", [
+    (["agent.arbiter.recent_frames=100"], r"agent.arbiter.recent_frames=100 .* agent.arbiter.n_steps=1"),
+    (["agent.arbiter.recent_frames=100", "agent.arbiter.n_steps=5", "buffer.capacity=20"],
+     r"buffer.capacity=20 < collector.total_frames=40"),
     (["agent.arbiter.n_steps=3", "agent.arbiter.bootstrap=max"], "agent.arbiter.n_steps=3 .* bootstrap=max"),
     (["agent.arbiter.acted_only=true", "agent.arbiter.bootstrap=mixture"],
      "agent.arbiter.acted_only=true .* needs agent.arbiter.bootstrap=module.*got mixture"),

@@ -124,11 +124,13 @@ def make_window_buffer(
     traj_key: NestedKey = ("collector", "traj_ids"),
     num_envs: int = 1,
     steps_per_env: int | None = None,
+    recent: int = 0,
 ) -> CheckedReplayBuffer:
     """A third view of ``transitions``' storage: ``windows`` windows of ``window_len`` consecutive steps per
     sample (``EpisodeWindowSampler``, flat ``windows * window_len``), for an n-step target such as the arbiter's
     (``ArbiterLoss(n_steps=window_len)``, ``CRAIL.update(windows=...)``). ``num_envs`` and ``steps_per_env`` as
-    in :func:`make_replay_buffers`.
+    in :func:`make_replay_buffers`; ``recent > 0`` starts every window among the last ``recent`` stored steps
+    (``EpisodeWindowSampler``).
 
     Examples:
         >>> import torch
@@ -144,7 +146,8 @@ def make_window_buffer(
     for name, value in (("window_len", window_len), ("windows", windows)):
         if int(value) < 1:
             raise ValueError(f"{name} must be >= 1, got {value!r}.")
-    sampler = EpisodeWindowSampler(window_len, traj_key=traj_key, num_envs=num_envs, steps_per_env=steps_per_env)
+    sampler = EpisodeWindowSampler(window_len, traj_key=traj_key, num_envs=num_envs, steps_per_env=steps_per_env,
+                                   recent=recent)
     return CheckedReplayBuffer(storage=transitions.storage, sampler=sampler, batch_size=windows * window_len)
 
 

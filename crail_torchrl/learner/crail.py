@@ -29,7 +29,7 @@ PAPER_MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "rein
 MIXING_SOURCES = ("own", "arbiter")
 # the arbiter's defaults (ArbiterLoss): one (256, 256) Q head scoring each module's mean action
 ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "module", "scale": "none",
-                    "gap_decay": 0.99, "n_steps": 1, "acted_only": False}
+                    "gap_decay": 0.99, "n_steps": 1, "acted_only": False, "recent_frames": 0}
 def warn_without_explorer(modules: Any, when: str = "") -> None:
     """Warns when every module is deterministic (DPG or fixed controllers): section 3.2.3 needs one to explore."""
     if not any(isinstance(m.actor, StochasticActor) for m in modules):
@@ -170,7 +170,9 @@ class CRAIL:
                 ``preset`` (its Q network), ``num_qvalue_nets``, ``samples``, ``bootstrap``,
                 ``scale``, ``gap_decay``, ``n_steps`` (> 1: it trains on windows of that many
                 steps, :meth:`update`'s ``windows``), ``acted_only`` (each head fitted at its
-                own module's steps only); its step size is ``lr["arbiter"]``.
+                own module's steps only), ``recent_frames`` (> 0, with ``n_steps > 1``: its windows start
+                among the last that many stored steps, :attr:`arbiter_recent`; 0: anywhere); its step
+                size is ``lr["arbiter"]``.
             reinforce_kwargs (mapping): extra ``ISReinforceLoss`` arguments
                 (``weighting``, ``truncation``, ``baseline``).
             max_grad_norm (float or mapping, optional): gradient-norm clipping: one
@@ -214,6 +216,13 @@ class CRAIL:
         if unknown:
             raise ValueError(f"Unknown arbiter options {unknown}; valid: {sorted(ARBITER_DEFAULTS)}.")
         arbiter_kwargs = {**ARBITER_DEFAULTS, **(arbiter_kwargs or {})}
+        recent = arbiter_kwargs["recent_frames"]
+        if isinstance(recent, bool) or not isinstance(recent, int) or recent < 0:
+            raise ValueError(f"arbiter recent_frames must be an integer >= 0 (0: windows from the whole buffer), got {recent!r}.")
+        if recent and int(arbiter_kwargs["n_steps"]) < 2:
+            raise ValueError(f"arbiter recent_frames={recent} draws the n-step windows from the newest steps, but n_steps="
+                             f"{arbiter_kwargs['n_steps']} trains on single transitions, whose TD(0) target bootstraps with "
+                             "each module's current action; set n_steps > 1 or recent_frames=0.")
         if str(arbiter_kwargs["preset"]).upper() not in PRESETS:
             raise ValueError(f"Unknown arbiter preset {arbiter_kwargs['preset']!r}; valid: {sorted(PRESETS)}.")
         lrs = step_sizes(lr)
@@ -284,6 +293,12 @@ class CRAIL:
         """Steps per window of the arbiter's batches (its ``n_steps``; 1 without an arbiter): sample them with
         ``EpisodeWindowSampler(crail.arbiter_window)`` (``make_window_buffer``)."""
         return 1 if self.arbiter is None else int(self.arbiter.loss.n_steps)
+
+    @property
+    def arbiter_recent(self) -> int:
+        """The arbiter's ``recent_frames``: sample its windows from the last that many stored steps
+        (``make_window_buffer(recent=...)``); 0 (or without an arbiter): from the whole buffer."""
+        return 0 if self.arbiter is None or self.arbiter_kwargs is None else int(self.arbiter_kwargs.get("recent_frames", 0))
 
     @property
     def has_rbf(self) -> bool:

@@ -207,6 +207,7 @@ class ModuleFactory:
         ``ARBITER_DEFAULTS`` (its ``preset``, ``bootstrap``, ...), trained at the learner's discount and rate."""
         options = dict(options)
         preset = str(options.pop("preset")).upper()
+        options.pop("recent_frames", None)  # how its windows are sampled (CRAIL.arbiter_recent), not the loss's
         outputs = len(actors) if options["bootstrap"] == "module" else 1
         critic = make_critic(preset, "Q", self.obs_dim, self.action_spec.shape[-1], outputs=outputs)
         loss = ArbiterLoss(critic, list(actors), beta=beta, names=list(names), **options).to(self.device)

@@ -48,6 +48,11 @@ class EpisodeWindowSampler(Sampler):
         num_envs (int): envs whose steps each write interleaves, in blocks. Defaults to 1.
         steps_per_env (int, optional): the steps of one env in each write
             (``frames_per_batch / num_envs``); needed when ``num_envs > 1``.
+        recent (int): ``0`` (the default): windows start anywhere in the storage; ``R > 0``: each window
+            starts among the last ``R`` stored steps (``R / num_envs`` of each env; the last ``T`` while
+            fewer than ``T`` are that recent), so that an n-step return, which is the return of whatever
+            policy acted, comes from the recent policies. Only while the storage has not wrapped (its
+            newest step is then its last one); a full storage is a ``RuntimeError``.
 
     Examples:
         >>> import torch
@@ -63,8 +68,10 @@ class EpisodeWindowSampler(Sampler):
     """
 
     def __init__(self, seq_len: int, *, traj_key: NestedKey = ("collector", "traj_ids"), done_key: NestedKey = ("next", "done"),
-                 max_tries: int = 100, num_envs: int = 1, steps_per_env: int | None = None) -> None:
+                 max_tries: int = 100, num_envs: int = 1, steps_per_env: int | None = None, recent: int = 0) -> None:
         super().__init__()
+        if int(recent) < 0:
+            raise ValueError(f"recent must be >= 0 (0: the whole storage), got {recent!r}.")
         if int(seq_len) < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len!r}.")
         if int(num_envs) < 1:
@@ -75,6 +82,7 @@ class EpisodeWindowSampler(Sampler):
         self.traj_key, self.done_key, self.max_tries = traj_key, done_key, int(max_tries)
         self.num_envs = int(num_envs)
         self.steps_per_env = int(steps_per_env) if num_envs > 1 and steps_per_env is not None else None
+        self.recent = int(recent)
 
     def window_index(self, env: torch.Tensor, env_time: torch.Tensor) -> torch.Tensor:
         """The storage index of step ``env_time`` of env ``env`` (before the wrap at the capacity)."""
@@ -97,12 +105,18 @@ class EpisodeWindowSampler(Sampler):
         length = n // self.num_envs  # steps stored per env
         if length < T:
             raise RuntimeError(f"the storage holds {length} steps per env, fewer than seq_len={T}.")
+        low, high = 0, (length if full else length - T + 1)  # window starts: low <= start < high
+        if self.recent:
+            if full:
+                raise RuntimeError(f"recent={self.recent}: the storage is full ({capacity} steps) and has wrapped, so "
+                                   "its newest steps are not its last ones; give it a capacity of at least the run's frames.")
+            low = max(0, min(length - -(-self.recent // self.num_envs), length - T))
         k = batch_size // T
         offsets = torch.arange(T)
         index = torch.empty(k, T, dtype=torch.long)
         todo = torch.arange(k)
         for _ in range(self.max_tries):
-            starts = torch.randint(length if full else length - T + 1, (len(todo),))
+            starts = torch.randint(low, high, (len(todo),))
             envs = torch.zeros_like(starts) if self.num_envs == 1 else torch.randint(self.num_envs, (len(todo),))
             candidate = self.window_index(envs[:, None], starts[:, None] + offsets) % capacity
             data = storage[candidate.reshape(-1)]

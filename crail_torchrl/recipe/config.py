@@ -247,6 +247,7 @@ SCHEMA: dict[str, Check] = {
     "agent.arbiter.gap_decay": number(0.0, below=1.0),
     "agent.arbiter.n_steps": integer(1),
     "agent.arbiter.acted_only": boolean(),
+    "agent.arbiter.recent_frames": integer(0),
     "agent.calibrate.every_frames": integer(0),
     "agent.calibrate.episodes": integer(1),
     "agent.weighting": choice(WEIGHTINGS, "weightings"),
@@ -436,6 +437,16 @@ def validate_calibration(cfg: DictConfig) -> None:
     if cfg.agent.mixing_source == "arbiter" and arbiter.acted_only and arbiter.bootstrap != "module":
         raise ValueError(f"agent.arbiter.acted_only=true fits each module's head at that module's own steps, so it needs "
                          f"agent.arbiter.bootstrap=module (one head per module), got {arbiter.bootstrap}.")
+    if cfg.agent.mixing_source == "arbiter" and arbiter.get("recent_frames", 0):
+        if arbiter.n_steps < 2:
+            raise ValueError(f"agent.arbiter.recent_frames={arbiter.recent_frames} draws the arbiter's n-step windows from "
+                             f"the newest steps, but agent.arbiter.n_steps={arbiter.n_steps} trains it on single "
+                             "transitions; set agent.arbiter.n_steps > 1 or agent.arbiter.recent_frames=0.")
+        if cfg.buffer.capacity < cfg.collector.total_frames:
+            raise ValueError(f"agent.arbiter.recent_frames={arbiter.recent_frames} takes the newest steps as the last "
+                             f"stored ones, which holds while the buffer does not wrap: buffer.capacity={cfg.buffer.capacity} "
+                             f"< collector.total_frames={cfg.collector.total_frames}; raise buffer.capacity or set "
+                             "agent.arbiter.recent_frames=0.")
     if cfg.agent.mixing_source == "arbiter" and cfg.learner.mode == "async":
         raise ValueError("agent.mixing_source=arbiter needs learner.mode=sync: the arbiter trains in the learner's loop, "
                          "beside every module; set learner.mode=sync or agent.mixing_source=own.")

@@ -151,12 +151,13 @@ def replay_factory(cfg: DictConfig, crail: CRAIL) -> functools.partial:
 
 def window_buffer(cfg: DictConfig, crail: CRAIL, transitions: Any) -> Any:
     """The arbiter's n-step windows over ``transitions``' storage (``make_window_buffer``: ``buffer.batch_size``
-    windows of ``agent.arbiter.n_steps`` steps), or ``None`` when ``crail`` trains on none."""
+    windows of ``agent.arbiter.n_steps`` steps, from the last ``agent.arbiter.recent_frames`` stored steps when
+    that is > 0), or ``None`` when ``crail`` trains on none."""
     if not crail.needs("windows"):
         return None
     num_envs, steps_per_env = storage_layout(cfg, crail)
     return make_window_buffer(transitions, crail.arbiter_window, cfg.buffer.batch_size, num_envs=num_envs,
-                              steps_per_env=steps_per_env)
+                              steps_per_env=steps_per_env, recent=crail.arbiter_recent)
 
 
 def make_collector(cfg: DictConfig, env: Any, policy: Any, frames: int, worker_envs: list | None = None) -> Any:

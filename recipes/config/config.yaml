@@ -64,6 +64,8 @@ agent:
                              # summing the rewards of the steps that module acted before bootstrapping (docs/learner.md)
     acted_only: false        # true: each module's head is fitted only at the steps that module acted (bootstrap=module;
                              # no head extrapolates to the other modules' actions)
+    recent_frames: 0         # n_steps > 1: > 0 starts its windows among the last that many stored steps, so that their
+                             # n-step returns are those of the modules' recent policies; 0: the whole buffer
   calibrate:                 # calibrated mixing values (docs/learner.md): every every_frames frames, each module acts
     every_frames: 0          # alone for `episodes` episodes on the evaluation env, and its bias b_i, the mean of
     episodes: 1              # V_i(x_t) - G_t over them, is subtracted from its V_i in Eq. 2; 0: never (the paper's Eq. 2).
