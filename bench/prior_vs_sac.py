@@ -19,10 +19,10 @@ actor). The sides, HalfCheetah-v5, ``--frames`` frames (100k), batches of 1,000 
   seconds at which each seed's mean return reaches ``--reach``, the targets, and a figure with seed bands.
 - ``sweep``: the whole comparison in one command. For each of ``--seeds`` (in order) each of ``--sides``
   (mixture, alone, stock) runs as its own process of this script, ``--jobs`` at a time, one thread each,
-  its output in ``<runs>/logs/<side>_s<seed>.log``; a finished run (its ``baselines.json``, or the stock
-  side's CSV) is skipped, an unfinished one resumes; then ``report`` over everything under ``--runs`` and
-  ``--stock-dir``. Hydra overrides after ``--`` go to every recipe run, ``--mixture KEY=VALUE ...`` to the
-  mixture's only.
+  its output in ``<runs>/logs/<side>_s<seed>.log``; a finished run (its ``baselines.json``, in its folder or
+  in its summary under ``--export``, or the stock side's CSV) is skipped, an unfinished one resumes; then
+  ``report`` over everything under ``--export`` (or ``--runs``) and ``--stock-dir``. Hydra overrides after
+  ``--`` go to every recipe run, ``--mixture KEY=VALUE ...`` to the mixture's only.
 
     python bench/prior_vs_sac.py mixture --seed 0 -- agent.mixing_source=arbiter
     python bench/prior_vs_sac.py alone --seed 0
@@ -134,10 +134,27 @@ SIDES = ("mixture", "alone", "stock")
 
 
 def finished(args, side: str, seed: int) -> bool:
+    """Whether the side has finished: the stock CSV, or the run's ``baselines.json`` in its folder or in its
+    summary under ``--export`` (a run of another machine, whose folder is not here). A run finished here
+    whose summary is not there yet is copied there."""
     if side == "stock":
         return (Path(args.stock_dir) / f"stock_s{seed}.csv").is_file()
     label = (args.label if side == "mixture" else None) or default_label(side)  # the sweep labels the mixture only
-    return (Path(args.runs) / f"{label}_s{seed}" / "baselines.json").is_file()
+    run = Path(args.runs) / f"{label}_s{seed}"
+    exported = args.export is not None and (Path(args.export) / run.name / "baselines.json").is_file()
+    if not (run / "baselines.json").is_file():
+        return exported
+    if args.export and not exported:
+        export(run, Path(args.export))
+    return True
+
+
+def export(run: Path, dest: Path) -> None:
+    """The run's summary (evaluations, weights, train scalars with their seconds) in ``dest/<run name>``."""
+    from crail_torchrl.recipe.run_dir import export_summary
+
+    written = export_summary(run, dest / run.name)
+    print(f"copied {len(written)} files of {run} to {dest / run.name}", flush=True)
 
 
 def side_command(args, side: str, seed: int) -> list[str]:
@@ -166,7 +183,7 @@ def sweep(args) -> list[str]:
     jobs = [Job(f"{side} s{seed}", side_command(args, side, seed), logs / f"{side}_s{seed}.log",
                 functools.partial(finished, args, side, seed)) for seed in args.seeds for side in args.sides]
     failed = run_jobs(jobs, args.jobs)
-    args.runs_to_report = []
+    args.runs_to_report = [str(p) for p in sorted(Path(args.export).glob("*_s*"))] if args.export else []
     report(args)
     if failed:
         print(f"failed: {', '.join(failed)}", flush=True)
@@ -372,11 +389,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     (run_mixture if args.side == "mixture" else run_alone)(args)
     if args.export:
-        from crail_torchrl.recipe.run_dir import export_summary
-
-        folder = run_dir(args, args.side)
-        written = export_summary(folder, Path(args.export) / folder.name)
-        print(f"copied {len(written)} files of {folder} to {Path(args.export) / folder.name}")
+        export(run_dir(args, args.side), Path(args.export))
 
 
 if __name__ == "__main__":

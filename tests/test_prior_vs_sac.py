@@ -42,6 +42,11 @@ def test_report_of_real_tiny_runs_against_the_definitions(tmp_path):
     rerun = run("sweep", *TINY, "--seeds", "0", "--sides", "mixture", "alone", "--runs", str(runs),
                 "--stock-dir", str(stock), "--label", "cpg_sac_arbiter")
     assert "mixture s0: finished before, skipped" in rerun and "alone s0: finished before, skipped" in rerun, rerun
+    # on a machine without the run folders, the exported summaries stand for them, and the report reads them
+    elsewhere = run("sweep", *TINY, "--seeds", "0", "--sides", "mixture", "alone", "--runs", str(tmp_path / "new"),
+                    "--stock-dir", str(stock), "--label", "cpg_sac_arbiter", "--export", str(docs))
+    assert "mixture s0: finished before, skipped" in elsewhere and "alone s0: finished before, skipped" in elsewhere
+    assert "| mixture (greedy) [cpg_sac_arbiter] | 1 |" in elsewhere and not (tmp_path / "new").exists(), elsewhere
     (stock / "stock_s0.csv").write_text("frames,return,return_stochastic,seconds\n20,1.0,0.5,3.0\n40,9.0,2.0,7.0\n")
     # the exported summary holds the scalars, not the checkpoint
     exported = docs / "cpg_sac_arbiter_s0"
