@@ -60,6 +60,8 @@ CONFIGS: dict[str, tuple[str, list[str]]] = {
     "crail_arbiter_gap_b2_twin": ("as crail_arbiter_gap_b2, the twin minimum",
                                   ["experiment=crail", "agent.mixing_source=arbiter", "agent.arbiter.scale=gap",
                                    "agent.beta=2.0", "agent.arbiter.num_qvalue_nets=2"]),
+    "crail_arbiter_gap_b6_samples4": ("as crail_arbiter_gap_b6, each module scored over 4 action draws",
+                                      ["experiment=crail", *ARBITER, "agent.arbiter.samples=4"]),
     "crail_arbiter_gap_b2_mixboot": ("as crail_arbiter_gap_b2, bootstrapping through the mixture",
                                      ["experiment=crail", "agent.mixing_source=arbiter", "agent.arbiter.scale=gap",
                                       "agent.beta=2.0", "agent.arbiter.bootstrap=mixture"]),
