@@ -17,6 +17,8 @@ actor). The sides, HalfCheetah-v5, ``--frames`` frames (100k), batches of 1,000 
 - ``report``: per curve, the mean over seeds at every evaluation, the AUC (mean of the evaluations from
   ``--every`` frames to ``--frames``) of every seed with its mean and range, the first frame and training
   seconds at which each seed's mean return reaches ``--reach``, the targets, and a figure with seed bands.
+  On cheetah-run the table has a row of the published state-based SAC (``PUBLISHED``: TD-MPC2's, whose
+  100k steps are 200k control steps, as its wrapper repeats each action twice), compared at 100k frames.
 - ``sweep``: the whole comparison in one command. For each of ``--seeds`` (in order) each of ``--sides``
   (mixture, alone, stock) runs as its own process of this script, ``--jobs`` at a time, one thread each,
   its output in ``<runs>/logs/<side>_s<seed>.log``; a finished run (its ``baselines.json``, in its folder or
@@ -62,6 +64,16 @@ CURVES = {
     "CPG alone": ("mixture", "cpg", "return.csv"),
     "CPG alone, with its noise": ("mixture", "cpg", "return_stochastic.csv"),
     "SAC alone": ("alone", MODULE, "return.csv"),
+}
+
+# A published figure to compare against, by task: its curve name, {seed: {its steps: mean return}} and a note.
+# TD-MPC2's SAC baseline (github.com/nicklashansen/tdmpc2, results/sac/cheetah-run.csv, seeds 1 to 3): its
+# dm_control wrapper repeats each action for 2 control steps and its trainer counts one step per action, so its
+# 100k steps are 200k control steps (1,000-step episodes of 500 actions); our frames are control steps.
+PUBLISHED = {
+    "cheetah-run": ("published SAC (TD-MPC2), 100k of its steps = 200k control steps",
+                    {1: {100_000: 362.4}, 2: {100_000: 236.9}, 3: {100_000: 331.1}},
+                    "at twice the control steps of our 100k frames"),
 }
 
 
@@ -298,7 +310,12 @@ def report(args) -> list[dict]:
     curves = collect(folders, Path(args.stock_dir))
     if not curves:
         raise SystemExit(f"no runs under {[str(f) for f in folders]} and no stock_s*.csv under {args.stock_dir}.")
-    rows = report_rows(curves, args.every, args.frames, args.reach)
+    published = PUBLISHED.get(args.task)
+    if published is not None:  # in the table, not the figure, whose frames are control steps
+        name, seeds, _ = published
+        rows = report_rows({**curves, name: {s: (v, {}) for s, v in seeds.items()}}, args.every, args.frames, args.reach)
+    else:
+        rows = report_rows(curves, args.every, args.frames, args.reach)
     print(f"AUC: the mean of the evaluations from {args.every:,} to {args.frames:,} frames "
           f"({args.episodes} episodes each); range over seeds; 'reach': first frame (training seconds) at >= {args.reach:,.0f}")
     print("| curve | seeds | AUC by seed | AUC mean (range) | at end | reach by seed |")
@@ -310,9 +327,15 @@ def report(args) -> list[dict]:
                           for s, v in r["reach"].items())
         print(f"| {r['curve']} | {len(r['seeds'])} | {by_seed} | {fmt(r['auc_mean'])}{span} | {fmt(r['at_end'])} | {reach} |")
     labels = sorted({r["curve"].rsplit(" [", 1)[1][:-1] for r in rows if r["curve"].endswith("]")})
+    by_name = {r["curve"]: r for r in rows}
     for label in labels:
-        for line in targets({r["curve"]: r for r in rows}, label, args.every, args.frames):
+        for line in targets(by_name, label, args.every, args.frames):
             print(line)
+        greedy = by_name.get(f"mixture (greedy) [{label}]")
+        if published is not None and greedy and greedy["at_end"] is not None and by_name[published[0]]["at_end"]:
+            alone = by_name.get("SAC alone", {}).get("at_end")
+            print(f"{label}: at {args.frames:,} frames: greedy mixture {fmt(greedy['at_end'])}, SAC alone {fmt(alone)}, "
+                  f"{published[0]} {fmt(by_name[published[0]]['at_end'])} ({published[2]})")
     if args.figure:
         figure(curves, args.figure, args.task)
     return rows

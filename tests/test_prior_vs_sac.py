@@ -90,3 +90,19 @@ def test_a_sweep_refuses_before_it_runs_anything(tmp_path, args, message):
                             capture_output=True, text=True)
     assert result.returncode == 1 and message in result.stderr, result.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_cheetah_run_report_shows_the_published_sac_at_its_control_steps(tmp_path):
+    (tmp_path / "stock_s0.csv").write_text("frames,return,return_stochastic,seconds\n"
+                                           "50000,100.0,90.0,10.0\n100000,200.0,150.0,20.0\n")
+    run_dir = tmp_path / "cpg_sac_s0"  # a run's summary, as export_summary writes it
+    (run_dir / "logs" / "scalars" / "eval" / "mixture").mkdir(parents=True)
+    (run_dir / "run.json").write_text("{}")
+    (run_dir / "logs" / "scalars" / "eval" / "mixture" / "return.csv").write_text("50000,120.0\n100000,320.0\n")
+    out = run("report", "--backend", "dm_control", "--frames", "100000", "--every", "50000", "--runs", str(tmp_path),
+              "--stock-dir", str(tmp_path), "--reach", "1000")
+    # TD-MPC2's SAC at 100k of its steps, seeds 1 to 3: (362.4 + 236.9 + 331.1) / 3 = 310.13
+    assert "| published SAC (TD-MPC2), 100k of its steps = 200k control steps | 3 | s1 -, s2 -, s3 - | - | 310 |" in out, out
+    assert "| stock SAC | 1 | s0 150 | 150 (150 to 150) | 200 |" in out, out
+    assert ("cpg_sac: at 100,000 frames: greedy mixture 320, SAC alone -, published SAC (TD-MPC2), 100k of its steps = "
+            "200k control steps 310 (at twice the control steps of our 100k frames)") in out, out
