@@ -29,6 +29,19 @@ class Job:
     on_success: Callable[[], object] | None = None
 
 
+def finished_here_or_exported(run: Path, export: Path | None, copy: Callable[[Path, Path], object],
+                              marker: str = "baselines.json") -> bool:
+    """Whether ``run`` has finished (its ``marker``, written by a run's last step), in its folder or in its
+    summary ``export/<run name>`` (a run of another machine, whose folder is not here). A run finished here
+    whose summary is not there yet is copied there with ``copy(run, export)``."""
+    exported = export is not None and (export / run.name / marker).is_file()
+    if not (run / marker).is_file():
+        return exported
+    if export is not None and not exported:
+        copy(run, export)
+    return True
+
+
 def run_jobs(jobs: list[Job], at_once: int, poll_s: float = 0.2) -> list[str]:
     """Runs ``jobs`` in order, ``at_once`` processes at a time, each one's output appended to its log.
     Prints one line per job as it starts, is skipped and ends. Returns the failed ones, with their logs."""

@@ -51,7 +51,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-from jobs import Job, run_jobs, split_overrides  # noqa: E402
+from jobs import Job, finished_here_or_exported, run_jobs, split_overrides  # noqa: E402
 RUNS = ROOT / "runs" / "prior"
 DOCS = ROOT / "docs" / "prior"
 TASKS = {"gymnasium": "HalfCheetah-v5", "dm_control": "cheetah-run"}
@@ -152,13 +152,8 @@ def finished(args, side: str, seed: int) -> bool:
     if side == "stock":
         return (Path(args.stock_dir) / f"stock_s{seed}.csv").is_file()
     label = (args.label if side == "mixture" else None) or default_label(side)  # the sweep labels the mixture only
-    run = Path(args.runs) / f"{label}_s{seed}"
-    exported = args.export is not None and (Path(args.export) / run.name / "baselines.json").is_file()
-    if not (run / "baselines.json").is_file():
-        return exported
-    if args.export and not exported:
-        export(run, Path(args.export))
-    return True
+    return finished_here_or_exported(Path(args.runs) / f"{label}_s{seed}", Path(args.export) if args.export else None,
+                                     export)
 
 
 def export(run: Path, dest: Path) -> None:
@@ -311,11 +306,10 @@ def report(args) -> list[dict]:
     if not curves:
         raise SystemExit(f"no runs under {[str(f) for f in folders]} and no stock_s*.csv under {args.stock_dir}.")
     published = PUBLISHED.get(args.task)
+    in_table = dict(curves)
     if published is not None:  # in the table, not the figure, whose frames are control steps
-        name, seeds, _ = published
-        rows = report_rows({**curves, name: {s: (v, {}) for s, v in seeds.items()}}, args.every, args.frames, args.reach)
-    else:
-        rows = report_rows(curves, args.every, args.frames, args.reach)
+        in_table[published[0]] = {seed: (values, {}) for seed, values in published[1].items()}
+    rows = report_rows(in_table, args.every, args.frames, args.reach)
     print(f"AUC: the mean of the evaluations from {args.every:,} to {args.frames:,} frames "
           f"({args.episodes} episodes each); range over seeds; 'reach': first frame (training seconds) at >= {args.reach:,.0f}")
     print("| curve | seeds | AUC by seed | AUC mean (range) | at end | reach by seed |")
@@ -331,10 +325,10 @@ def report(args) -> list[dict]:
     for label in labels:
         for line in targets(by_name, label, args.every, args.frames):
             print(line)
-        greedy = by_name.get(f"mixture (greedy) [{label}]")
-        if published is not None and greedy and greedy["at_end"] is not None and by_name[published[0]]["at_end"]:
+        greedy = by_name.get(f"mixture (greedy) [{label}]", {}).get("at_end")
+        if published is not None and greedy is not None and by_name[published[0]]["at_end"] is not None:
             alone = by_name.get("SAC alone", {}).get("at_end")
-            print(f"{label}: at {args.frames:,} frames: greedy mixture {fmt(greedy['at_end'])}, SAC alone {fmt(alone)}, "
+            print(f"{label}: at {args.frames:,} frames: greedy mixture {fmt(greedy)}, SAC alone {fmt(alone)}, "
                   f"{published[0]} {fmt(by_name[published[0]]['at_end'])} ({published[2]})")
     if args.figure:
         figure(curves, args.figure, args.task)

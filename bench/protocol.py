@@ -41,7 +41,7 @@ from statistics import mean
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-from jobs import Job, run_jobs, split_overrides  # noqa: E402
+from jobs import Job, finished_here_or_exported, run_jobs, split_overrides  # noqa: E402
 from protocol_table import markdown, table  # noqa: E402
 from rank_agreement import agreement, figure  # noqa: E402
 
@@ -96,13 +96,11 @@ def export(run: Path, dest: Path) -> Path:
 def finished_and_exported(args, config: str, seed: int) -> bool:
     """Whether the run has finished, here or as a summary under ``--export`` (a run of another machine, whose
     folder is not here); copies a finished run's summary there if it is not yet."""
+    def copy(run: Path, dest: Path) -> None:
+        print(f"{run.name}: summary copied to {export(run, dest)}", flush=True)
+
     run = Path(args.runs) / folder_name(config, args.task, seed)
-    exported = args.export is not None and (Path(args.export) / run.name / FINISHED).is_file()
-    if not (run / FINISHED).is_file():
-        return exported
-    if args.export and not exported:
-        print(f"{run.name}: summary copied to {export(run, Path(args.export))}", flush=True)
-    return True
+    return finished_here_or_exported(run, Path(args.export) if args.export else None, copy, FINISHED)
 
 
 def sweep(args) -> list[str]:
