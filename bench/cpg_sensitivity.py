@@ -6,8 +6,9 @@ plays the CPG alone from ``--episodes`` initial states (``episode_seeds``: the s
 run's evaluations starts from with ``eval.same_initial_states``) three ways:
 
 - ``alone``: the controller's own action (``FixedPolicy``, deterministic: ``clamp(a, -1 + eps, 1 - eps)``);
-- ``tanh(atanh(a))``: the same action after the round trip through the pre-tanh ``loc`` that the mixture
-  takes when it acts with the CPG's mean action (at most one float32 ulp from ``alone``);
+- ``tanh(atanh(a))``: the same action after the round trip through the pre-tanh ``loc`` (at most one
+  float32 ulp from ``alone``), which a greedy mixture took before it acted with a fixed controller's own
+  action (``FixedPolicy.greedy_action``);
 - ``+-1e-7 noise``: ``alone`` plus uniform noise in [-1e-7, 1e-7] (a fixed generator per episode).
 
 It prints every episode's return, the mean and the spread of each, and the largest action difference.

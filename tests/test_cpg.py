@@ -224,3 +224,34 @@ def test_shipped_params_run_forward(backend):
     if backend == "gymnasium":
         assert cpg_return > 100, cpg_return  # about 650 in 200 steps; zero actions give about 0
     assert cpg_return > zero_return + 5, (cpg_return, zero_return)
+
+
+@pytest.mark.parametrize("mode", ["stepwise", "episodic"])
+def test_greedy_mixture_that_selects_the_cpg_acts_as_the_cpg_alone_bit_for_bit(mode):
+    from torch import nn
+
+    from crail_torchrl.modules import MixtureActor, StateValueCritic
+
+    def constant_value(c):
+        net = nn.Linear(17, 1)
+        with torch.no_grad():
+            net.weight.zero_()
+            net.bias.fill_(c)
+        return StateValueCritic(net)
+
+    def rollout(policy, primer):
+        env = make_env("halfcheetah", "gymnasium", seed=3)
+        env.append_transform(primer)
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            return env.rollout(300, policy, break_when_any_done=False)
+
+    cpg = halfcheetah_cpg("gymnasium")
+    learner = make_actor("NN", "stochastic", 17, Bounded(-1.0, 1.0, (ACT,)))
+    mixture = MixtureActor([learner, cpg], [constant_value(0.0), constant_value(50.0)], beta=1.0, mode=mode)
+    mixed = rollout(mixture, mixture.make_tensordict_primer())
+    alone = rollout(cpg, cpg.controller.make_tensordict_primer())
+    assert (mixed["mixture_component"] == 1).all()
+    # the round trip through the CPG's pre-tanh mean would move some actions by an ulp
+    assert not torch.equal(torch.tanh(cpg.dist_params(alone)[0]), alone["action"])
+    assert torch.equal(mixed["action"], alone["action"])
+    assert torch.equal(mixed["next", "reward"], alone["next", "reward"])

@@ -205,6 +205,15 @@ class FixedPolicy(TensorDictModuleBase):
         with torch.no_grad():
             return self.controller(tensordict.select(*self.controller_in_keys, strict=False))
 
+    def greedy_action(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The deterministic action ``clamp(a(x), -1 + eps, 1 - eps)`` at the states of ``tensordict`` (writes nothing).
+
+        What :meth:`forward` writes outside ``RANDOM``. A mixture that acts greedily with this
+        controller takes this action, not ``tanh(loc)``: the round trip ``tanh(atanh(a))`` moves
+        it by up to one float32 ulp, enough to change an open-loop gait's episode by thousands.
+        """
+        return self._controller_action(tensordict, write_state=False).clamp(-1 + self.eps, 1 - self.eps)
+
     def dist_params(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, float]:
         """The pre-tanh ``(loc, exploration_scale)`` at the states of ``tensordict`` (writes nothing)."""
         return self._loc(self._controller_action(tensordict, write_state=False)), self.exploration_scale

@@ -51,7 +51,10 @@ class MixtureActor(TensorDictModuleBase):
     - **Acting.** Under ``ExplorationType.RANDOM`` (a ``Collector``'s
       default) it samples a component ``i ~ alpha(.|x)`` and then
       ``u ~ pi_i(.|x)``. Otherwise it takes the most probable component and
-      its deterministic action ``tanh(loc_i(x))``.
+      its deterministic action ``tanh(loc_i(x))``, or, for a component with a
+      ``greedy_action(td)`` method (a :class:`~crail_torchrl.modules.FixedPolicy`),
+      that action exactly: a greedy mixture that selects a fixed controller
+      acts as the controller alone does, bit for bit.
     - **Modes.** ``"stepwise"`` (Alg. 1) reselects at every step.
       ``"episodic"`` (Alg. 2) selects from ``alpha(.|x_0)`` where an episode
       starts (``"is_init"``) and keeps that component for the whole episode,
@@ -372,7 +375,10 @@ class MixtureActor(TensorDictModuleBase):
             choice = self._keep_held_choice(tensordict, choice)
         index = choice.unsqueeze(0).unsqueeze(-1).expand(1, *locs.shape[1:])
         loc, scale = locs.gather(0, index).squeeze(0), scales.gather(0, index).squeeze(0)
-        action = squashed_normal_sample(loc, scale) if explore else torch.tanh(loc)
+        if explore:
+            action = squashed_normal_sample(loc, scale)
+        else:
+            action = self._greedy_action(tensordict, choice, torch.tanh(loc))
         log_probs = squashed_normal_log_prob(locs, scales, action)  # [M, *B]
         for actor in self.actors:
             advance = getattr(actor, "advance_state", None)
@@ -385,6 +391,14 @@ class MixtureActor(TensorDictModuleBase):
         tensordict.set(self.values_key, values)
         tensordict.set(self.component_key, choice)
         return tensordict
+
+    def _greedy_action(self, tensordict: TensorDictBase, choice: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``action`` (the selected ``tanh(loc)``) with each fixed controller's own action where it is selected."""
+        for i, actor in enumerate(self.actors):
+            greedy = getattr(actor, "greedy_action", None)
+            if greedy is not None:  # no tanh(atanh(a)) round trip (docs/cpg.md)
+                action = torch.where((choice == i).unsqueeze(-1), greedy(tensordict), action)
+        return action
 
     def _previous_choice(self, tensordict: TensorDictBase, fresh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(starts, previous)``: where a choice must be made afresh (an episode starts, or nothing is carried),
