@@ -7,10 +7,12 @@ Every side is scored by one function (``crail_torchrl.recipe.evaluation.evaluate
 with each policy's exploration (pi_bar for the mixture, the CPG with its noise, stock SAC's stochastic
 actor). The sides, HalfCheetah-v5, ``--frames`` frames (100k), batches of 1,000 frames, one update per frame:
 
-- ``mixture``: ``recipes/train.py experiment=cpg_sac`` (the shipped CPG beside the modern SAC module),
-  resumable, in ``runs/prior/<task>/<label>_s<seed>``; hydra overrides after ``--`` (for example
-  ``-- agent.mixing_source=arbiter agent.arbiter.scale=gap agent.beta=2.0 agent.hold_steps=50``). Its
-  run logs the mixture (greedy and pi_bar), the SAC module inside it and the CPG alone.
+- ``mixture``: ``recipes/train.py experiment=cpg_sac`` (the shipped CPG beside the modern SAC module) with
+  ``KEPT``, the configuration docs/results.md reports (one module per episode, Alg. 2, scored by the arbiter
+  with its scale-free beta; ``--preset none``: the experiment's own defaults, stepwise with the paper's
+  Eq. 2), resumable, in ``runs/prior/<task>/<label>_s<seed>``; hydra overrides after ``--`` win over the
+  preset (for example ``-- agent.beta=0.5``). Its run logs the mixture (greedy and pi_bar), the SAC module
+  inside it and the CPG alone.
 - ``alone``: the same SAC module trained alone (``experiment=single``), 10k uniform random frames first.
 - ``stock``: torchrl's ``sota-implementations/sac`` (``bench/sac_parity.py``'s loop, 10k random frames
   first); it does not resume. Writes ``docs/prior/<task>/stock_s<seed>.csv``.
@@ -26,11 +28,11 @@ actor). The sides, HalfCheetah-v5, ``--frames`` frames (100k), batches of 1,000 
   ``report`` over everything under ``--export`` (or ``--runs``) and ``--stock-dir``. Hydra overrides after
   ``--`` go to every recipe run, ``--mixture KEY=VALUE ...`` to the mixture's only.
 
-    python bench/prior_vs_sac.py mixture --seed 0 -- agent.mixing_source=arbiter
+    python bench/prior_vs_sac.py mixture --seed 0
     python bench/prior_vs_sac.py alone --seed 0
     python bench/prior_vs_sac.py stock --seed 0 --rl-repo PATH      # a checkout of pytorch/rl
     python bench/prior_vs_sac.py report --figure prior_vs_sac.png   # every run under runs/prior/<task>
-    python bench/prior_vs_sac.py sweep --seeds 0 1 2 --jobs 2 --rl-repo PATH --mixture agent.mixing_source=arbiter
+    python bench/prior_vs_sac.py sweep --seeds 0 1 2 --jobs 2 --rl-repo PATH --export docs/prior/HalfCheetah-v5
 
 Training seconds are collection and updates on this machine (``train/seconds`` of a run; the stock loop
 timed the same way), evaluations excluded. ``--export docs/prior/HalfCheetah-v5`` copies each run's summary
@@ -65,6 +67,14 @@ CURVES = {
     "CPG alone, with its noise": ("mixture", "cpg", "return_stochastic.csv"),
     "SAC alone": ("alone", MODULE, "return.csv"),
 }
+
+# The mixture's configuration (docs/results.md, "cpg_sac, the kept configuration"): Alg. 2's selection, one module
+# per episode; Eq. 2's values from the arbiter, 50-step targets, twin heads, trained on the windows its module acted
+# on among the newest 20k frames; weights over the gaps to the mean, divided by their running scale, beta 0.25.
+KEPT = ["experiment.mode=episodic", "agent.mixing_source=arbiter", "agent.arbiter.scale=gap", "agent.beta=0.25",
+        "agent.arbiter.n_steps=50", "agent.arbiter.num_qvalue_nets=2", "agent.arbiter.acted_only=true",
+        "agent.arbiter.recent_frames=20000"]
+PRESETS = {"kept": KEPT, "none": []}  # --preset: what the mixture's overrides start from
 
 # A published figure to compare against, by task: its curve name, {seed: {its steps: mean return}} and a note.
 # TD-MPC2's SAC baseline (github.com/nicklashansen/tdmpc2, results/sac/cheetah-run.csv, seeds 1 to 3): its
@@ -103,7 +113,8 @@ def run_dir(args, kind: str) -> Path:
 
 
 def run_mixture(args) -> None:
-    run_recipe(["experiment=cpg_sac", f"run_dir={run_dir(args, 'mixture')}", *protocol(args), *args.overrides])
+    run_recipe(["experiment=cpg_sac", *PRESETS[args.preset], f"run_dir={run_dir(args, 'mixture')}", *protocol(args),
+                *args.overrides])
 
 
 def run_alone(args) -> None:
@@ -171,8 +182,8 @@ def side_command(args, side: str, seed: int) -> list[str]:
            "--runs", args.runs, "--stock-dir", args.stock_dir, "--threads", str(args.threads)]
     if side == "stock":
         return [*cmd, "--rl-repo", args.rl_repo]
-    if side == "mixture" and args.label:
-        cmd += ["--label", args.label]
+    if side == "mixture":
+        cmd += ["--preset", args.preset, *(["--label", args.label] if args.label else [])]
     if args.export:
         cmd += ["--export", args.export]
     return [*cmd, "--", *args.overrides, *(args.mixture if side == "mixture" else [])]
@@ -381,6 +392,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="sweep: the seeds, in order")
     parser.add_argument("--sides", nargs="+", default=list(SIDES), help=f"sweep: any of {list(SIDES)}")
     parser.add_argument("--jobs", type=int, default=1, help="sweep: processes at once (one core each)")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="kept",
+                        help="mixture: kept (KEPT, the reported configuration) or none (experiment=cpg_sac's defaults); "
+                             "overrides after -- win")
     parser.add_argument("--mixture", nargs="*", default=[], metavar="KEY=VALUE",
                         help="sweep: hydra overrides for the mixture's runs only")
     args = parser.parse_args(argv)

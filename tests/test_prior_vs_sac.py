@@ -27,18 +27,21 @@ def curve(path: Path) -> dict[int, float]:
 def test_report_of_real_tiny_runs_against_the_definitions(tmp_path):
     runs, stock, docs = tmp_path / "runs", tmp_path / "stock", tmp_path / "docs"
     stock.mkdir()
-    # the sweep: both recipe sides of seed 0 as two processes at once, the mixture's own overrides to it only
+    # the sweep: both recipe sides of seed 0 as two processes at once, the mixture's own overrides to it only,
+    # over its kept configuration
     out = run("sweep", *TINY, "--seeds", "0", "--sides", "mixture", "alone", "--jobs", "2", "--runs", str(runs),
               "--stock-dir", str(stock), "--label", "cpg_sac_arbiter", "--export", str(docs),
-              "--mixture", "agent.mixing_source=arbiter", "agent.hold_steps=5",
+              "--mixture", "agent.arbiter.n_steps=5", "agent.arbiter.recent_frames=30",
               "--", *RECIPE_TINY, "collector.init_random_frames=20")
     assert "mixture s0: done" in out and "alone s0: done" in out, out
     assert "| mixture (greedy) [cpg_sac_arbiter] | 1 |" in out and "| SAC alone | 1 |" in out, out
     assert (runs / "logs" / "mixture_s0.log").is_file() and (runs / "logs" / "alone_s0.log").is_file()
     mixture_config = (runs / "cpg_sac_arbiter_s0" / "config.yaml").read_text()
-    assert "hold_steps: 5" in mixture_config and "mixing_source: arbiter" in mixture_config
+    for line in ["mode: episodic", "mixing_source: arbiter", "scale: gap", "beta: 0.25", "num_qvalue_nets: 2",
+                 "acted_only: true", "n_steps: 5", "recent_frames: 30"]:
+        assert line in mixture_config, line  # prior_vs_sac.KEPT, then the overrides
     alone_config = (runs / "single_sac2_nn256_s0" / "config.yaml").read_text()
-    assert "hold_steps: 1" in alone_config and "mixing_source: own" in alone_config  # the mixture's overrides only
+    assert "recent_frames: 0" in alone_config and "mixing_source: own" in alone_config  # the mixture's only
     rerun = run("sweep", *TINY, "--seeds", "0", "--sides", "mixture", "alone", "--runs", str(runs),
                 "--stock-dir", str(stock), "--label", "cpg_sac_arbiter")
     assert "mixture s0: finished before, skipped" in rerun and "alone s0: finished before, skipped" in rerun, rerun
