@@ -228,16 +228,9 @@ def test_shipped_params_run_forward(backend):
 
 @pytest.mark.parametrize("mode", ["stepwise", "episodic"])
 def test_greedy_mixture_that_selects_the_cpg_acts_as_the_cpg_alone_bit_for_bit(mode):
-    from torch import nn
+    from test_mixture import constant_value
 
-    from crail_torchrl.modules import MixtureActor, StateValueCritic
-
-    def constant_value(c):
-        net = nn.Linear(17, 1)
-        with torch.no_grad():
-            net.weight.zero_()
-            net.bias.fill_(c)
-        return StateValueCritic(net)
+    from crail_torchrl.modules import MixtureActor
 
     def rollout(policy, primer):
         env = make_env("halfcheetah", "gymnasium", seed=3)
@@ -247,7 +240,7 @@ def test_greedy_mixture_that_selects_the_cpg_acts_as_the_cpg_alone_bit_for_bit(m
 
     cpg = halfcheetah_cpg("gymnasium")
     learner = make_actor("NN", "stochastic", 17, Bounded(-1.0, 1.0, (ACT,)))
-    mixture = MixtureActor([learner, cpg], [constant_value(0.0), constant_value(50.0)], beta=1.0, mode=mode)
+    mixture = MixtureActor([learner, cpg], [constant_value(0.0, 17), constant_value(50.0, 17)], beta=1.0, mode=mode)
     mixed = rollout(mixture, mixture.make_tensordict_primer())
     alone = rollout(cpg, cpg.controller.make_tensordict_primer())
     assert (mixed["mixture_component"] == 1).all()

@@ -15,8 +15,8 @@ OBS, ACT = 4, 2
 SPEC = Bounded(-1.0, 1.0, (ACT,))
 
 
-def constant_value(c):
-    net = nn.Linear(OBS, 1)
+def constant_value(c, obs_dim=OBS):
+    net = nn.Linear(obs_dim, 1)
     with torch.no_grad():
         net.weight.zero_()
         net.bias.fill_(c)
