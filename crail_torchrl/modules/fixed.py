@@ -172,8 +172,11 @@ class FixedPolicy(TensorDictModuleBase):
             )
         return action
 
+    def _clamp(self, action: torch.Tensor) -> torch.Tensor:
+        return action.clamp(-1 + self.eps, 1 - self.eps)  # the deterministic action, and atanh's domain
+
     def _loc(self, action: torch.Tensor) -> torch.Tensor:
-        return torch.atanh(action.clamp(-1 + self.eps, 1 - self.eps))
+        return torch.atanh(self._clamp(action))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         # a stateful controller writes its next state (and its raw action, overwritten below)
@@ -183,7 +186,7 @@ class FixedPolicy(TensorDictModuleBase):
         if exploration_type() == ExplorationType.RANDOM:
             action = squashed_normal_sample(loc, self.exploration_scale)
         else:
-            action = action.clamp(-1 + self.eps, 1 - self.eps)
+            action = self._clamp(action)
         tensordict.set("action", action)
         tensordict.set("action_log_prob", squashed_normal_log_prob(loc, self.exploration_scale, action))
         return tensordict
@@ -212,7 +215,7 @@ class FixedPolicy(TensorDictModuleBase):
         controller takes this action, not ``tanh(loc)``: the round trip ``tanh(atanh(a))`` moves
         it by up to one float32 ulp, enough to change an open-loop gait's episode by thousands.
         """
-        return self._controller_action(tensordict, write_state=False).clamp(-1 + self.eps, 1 - self.eps)
+        return self._clamp(self._controller_action(tensordict, write_state=False))
 
     def dist_params(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, float]:
         """The pre-tanh ``(loc, exploration_scale)`` at the states of ``tensordict`` (writes nothing)."""
