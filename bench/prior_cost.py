@@ -21,7 +21,6 @@ import platform
 import sys
 import time
 import warnings
-from pathlib import Path
 from statistics import median
 
 import torch
@@ -29,18 +28,17 @@ from hydra import compose, initialize_config_dir
 
 from crail_torchrl.learner import sample_sequences
 from crail_torchrl.recipe import CONFIG_DIR
-from crail_torchrl.recipe.factories import build, make_collector, window_buffer
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from prior_vs_sac import KEPT  # noqa: E402  (the mixture's reported configuration, one place)
+from crail_torchrl.recipe.factories import build, make_collector, set_torch_options, window_buffer
+from prior_vs_sac import KEPT  # the mixture's reported configuration (bench/ is on the path of a script run)
 
 warnings.filterwarnings("ignore")
 
 
 def learner(overrides: list[str]):
-    """The recipe's learner and buffers for ``overrides``: ``(env, crail, transitions, sequences, windows)``."""
+    """The recipe's learner and buffers for ``overrides``: ``(cfg, env, crail, transitions, sequences, windows)``."""
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=overrides)
+    set_torch_options(cfg)  # threads and denormals, as the recipe
     torch.manual_seed(cfg.seed)
     env, eval_env, crail, transitions, sequences = build(cfg)
     eval_env.close()
@@ -48,10 +46,10 @@ def learner(overrides: list[str]):
 
 
 def batches(crail, transitions, sequences, windows) -> tuple:
-    """The batches one recipe update samples (``Training.update``): transitions, sequences, windows (or None)."""
-    return (transitions.sample() if crail.needs("transitions") else None,
-            sample_sequences(sequences) if crail.needs("sequences") else None,
-            sample_sequences(windows) if windows is not None else None)
+    """The batches one recipe update samples, in ``Training.update``'s order: ``(transitions, sequences, windows)``."""
+    seq = sample_sequences(sequences) if crail.needs("sequences") else None
+    win = sample_sequences(windows) if windows is not None else None
+    return transitions.sample() if crail.needs("transitions") else None, seq, win
 
 
 def parts(crail, transitions, sequences, windows) -> dict[str, float]:
@@ -93,7 +91,6 @@ def main(argv: list[str] | None = None) -> None:
               f"buffer.capacity={max(args.frames, 20_000)}", "collector.frames_per_batch=1000"]
     mixture = learner(["experiment=cpg_sac", *KEPT, *common, *args.overrides])
     alone = learner(["experiment=single", "experiment.module=sac2-nn256", *common])
-    torch.set_num_threads(args.threads)
     cfg, env, crail, transitions, sequences, windows = mixture
     collector = make_collector(cfg, env, crail.mixture, args.frames)
     for data in collector:  # the same frames into both buffers
