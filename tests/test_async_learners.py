@@ -33,7 +33,9 @@ TINY = [
     "eval.every_frames=100", "eval.episodes=1", "eval.max_episode_steps=10", "checkpoint.every_frames=100",
     "logger.progress=false",
 ]
-ASYNC = ["learner.mode=async", "learner.sync_every=2", "learner.groups=[[sac_rbf,dpg_rbf],[reinforce_rbf]]"]
+LAG = 30
+ASYNC = ["learner.mode=async", "learner.sync_every=2", "learner.groups=[[sac_rbf,dpg_rbf],[reinforce_rbf]]",
+         f"learner.max_lag={LAG}"]
 
 
 def config(run_dir, *overrides):
@@ -58,12 +60,16 @@ def check_learner_state(state):
         assert {s["step"].item() for s in module["optimizer"]["state"].values()} == {module["num_updates"]}, name
 
 
-def check_versions(versions, state):
-    """Versions per frame: one per module, never decreasing over the frames, at most what the modules reached."""
+def check_versions(versions, state, first=20):
+    """Versions per frame from frame ``first`` on: one per module, never decreasing over the frames, at most what
+    the modules reached, and within learner.max_lag of the ceiling: the batch that starts at frame f (updates
+    began at frame 20, one per frame) acts with versions >= f - LAG."""
     assert versions.shape[-1] == len(MODULES) and (versions >= 0).all()
     assert (versions.diff(dim=0) >= 0).all()
     reached = torch.tensor([state["learner"]["modules"][n]["num_updates"] for n in MODULES])
     assert (versions <= reached).all() and (versions[-1] > 0).all()
+    starts = torch.arange(first, first + len(versions), 20)
+    assert (versions[starts - first] >= (starts - LAG).unsqueeze(-1)).all(), versions[starts - first]
 
 
 # ----------------------------------------------------------------------------- the library
@@ -73,7 +79,8 @@ def test_the_collector_acts_with_the_recorded_versions_and_a_failed_learner_is_n
     env = make_env("HalfCheetah-v5", "gymnasium", seed=0)
     crail = CRAIL.build(["sac-rbf", "dpg-rbf", "reinforce-rbf"], 17, env.full_action_spec["action"], seq_len=10)
     transitions, sequences = make_replay_buffers(1000, 16, 2, 10, sequence_sampler="window")
-    learners = AsyncLearners(crail, transitions, sequences, groups=[["sac_rbf", "dpg_rbf"], ["reinforce_rbf"]], sync_every=3)
+    learners = AsyncLearners(crail, transitions, sequences, groups=[["sac_rbf", "dpg_rbf"], ["reinforce_rbf"]], sync_every=3,
+                             max_lag=5)
     collector = Collector(env, crail.mixture, frames_per_batch=20, total_frames=240, exploration_type=ExplorationType.RANDOM)
     seen, budget = [], 0.0
     for data in collector:
@@ -91,8 +98,10 @@ def test_the_collector_acts_with_the_recorded_versions_and_a_failed_learner_is_n
     assert all(live[n]["num_updates"] >= v for n, v in learners.versions.items())
     learners.close()
     seen = torch.stack(seen)
-    assert (seen[-1] > 0).all() and (seen.diff(dim=0) >= 0).all()
+    assert (seen.diff(dim=0) >= 0).all()
     assert all(v % 3 == 0 for v in seen.flatten().tolist())  # published every 3 updates
+    ceiling = torch.arange(len(seen)).unsqueeze(-1) * 20  # batch k acts after the pull under the ceiling 20 k
+    assert (seen >= ceiling - 5).all() and (seen[1:] > 0).all(), seen  # max_lag=5: waited for the learners
     assert all(0 < m.num_updates <= budget for m in crail.modules.values())
     assert learners.versions == {n: m.num_updates for n, m in crail.modules.items()}  # the final states, loaded
     # a learner that fails is named, with its error, in the main process
@@ -105,6 +114,20 @@ def test_the_collector_acts_with_the_recorded_versions_and_a_failed_learner_is_n
             failing.pull()
             time.sleep(0.01)
     failing.terminate()
+    # a learner that cannot reach the ceiling minus max_lag in time is named, with its version
+    with pytest.raises(ValueError, match=re.escape("max_lag must be None (no bound) or an integer >= sync_every - 1 = 2 "
+                                                   "(a module publishes every sync_every=3 updates), got 1.")):
+        AsyncLearners(crail, transitions, sequences, sync_every=3, max_lag=1)
+    with torch.no_grad():
+        crail.modules["sac_rbf"].loss.log_alpha.fill_(0.0)
+    slow = AsyncLearners(crail, transitions, sequences, groups="approximator", sync_every=3, max_lag=2)
+    slow.start(budget + 100_000)
+    slow.timeout = 0.5  # far too short for the 100,000 updates allowed
+    with pytest.raises(LearnerError, match=r"the modules \{'sac_rbf': \d+, 'dpg_rbf': \d+, 'reinforce_rbf': \d+\} \(name: "
+                       rf"published version\) did not reach version {int(budget) + 99_998} \(the ceiling "
+                       rf"{int(budget) + 100_000} minus max_lag=2\) within 0.5 s."):
+        slow.pull()
+    slow.terminate()
 
 
 # ----------------------------------------------------------------------------- the recipe
@@ -191,6 +214,9 @@ def test_a_time_budget_stops_the_run_and_holds_on_resume(tmp_path, capsys):
      "'all'] or a list of non-empty lists that holds every module once; the modules are ['sac_rbf', 'dpg_rbf', "
      "'reinforce_rbf'] (missing: ['reinforce_rbf'])."),
     ("learner.groups=[[sac_rbf,dpg_rbf],[reinforce_nn]]", "(unknown: ['reinforce_nn']) (missing: ['reinforce_rbf'])."),
+    ("learner.max_lag=10", "learner.max_lag=10 must be null (no bound) or at least learner.sync_every - 1 = 49: a module "
+     "publishes its parameters every learner.sync_every=50 updates."),
+    ("learner.max_lag=-1", "learner.max_lag must be null (no bound) or an integer >= learner.sync_every - 1, got -1."),
     ("collector.max_seconds=-1", "collector.max_seconds must be null (no time budget) or a number > 0, got -1."),
 ])
 def test_bad_learner_settings_name_the_key_the_value_and_the_choices(tmp_path, override, message):

@@ -293,6 +293,10 @@ class AsyncLearners:
     Keyword Args:
         groups: which modules share a worker (:func:`resolve_groups`). Defaults to ``"approximator"``.
         sync_every (int): a learner publishes a module every this many updates of it. Defaults to 50.
+        max_lag (int): a bound on how far the acting parameters trail the update ceiling: :meth:`pull`
+            waits until every module has published a version of at least ``floor(allowance) - max_lag``
+            updates (at least ``sync_every - 1``, since versions are published every ``sync_every``
+            updates). Defaults to ``None``: no bound, the main process never waits for a learner.
         backend (str): ``"processes"`` (worker processes on this machine) or ``"ray"`` (Ray tasks
             of one CPU each; ``ray.init`` first). Defaults to ``"processes"``.
         make_replay (callable): with ``backend="ray"``, builds the replay host's views like
@@ -310,7 +314,7 @@ class AsyncLearners:
         self, crail: CRAIL, transitions: TensorDictReplayBuffer, sequences: TensorDictReplayBuffer, *,
         groups: str | Sequence[Sequence[str]] = "approximator", sync_every: int = 50, backend: str = "processes",
         make_replay: Callable[[], Buffers] | None = None, placement: Sequence[str | None] | None = None, threads: int = 1,
-        seed: int = 0, timeout: float = 600.0,
+        seed: int = 0, timeout: float = 600.0, max_lag: int | None = None,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"Unknown backend {backend!r}; valid backends: {list(BACKENDS)}.")
@@ -318,6 +322,9 @@ class AsyncLearners:
             raise ValueError("backend='ray' needs make_replay, which builds the replay host's views.")
         if isinstance(sync_every, bool) or not isinstance(sync_every, int) or sync_every < 1:
             raise ValueError(f"sync_every must be a positive integer, got {sync_every!r}.")
+        if max_lag is not None and (isinstance(max_lag, bool) or not isinstance(max_lag, int) or max_lag < sync_every - 1):
+            raise ValueError(f"max_lag must be None (no bound) or an integer >= sync_every - 1 = {sync_every - 1} (a "
+                             f"module publishes every sync_every={sync_every} updates), got {max_lag!r}.")
         self.crail, self.transitions, self.sequences = crail, transitions, sequences
         self.groups = resolve_groups({n: approximator(m) for n, m in crail.modules.items()}, groups)
         check_placement(self.groups, placement)
@@ -325,7 +332,7 @@ class AsyncLearners:
             raise ValueError(f"placement={list(placement)!r} chooses Ray nodes; it needs backend='ray', got {backend!r}.")
         self.placement = None if placement is None else list(placement)
         self.nodes: dict[int, str | None] = {}  # worker -> the Ray node it runs on, from its ready report
-        self.sync_every, self.backend, self.make_replay = sync_every, backend, make_replay
+        self.sync_every, self.max_lag, self.backend, self.make_replay = sync_every, max_lag, backend, make_replay
         self.threads, self.seed, self.timeout = threads, seed, timeout
         self.versions = {n: m.num_updates for n, m in crail.modules.items()}  # the versions the mixture acts with
         self.transport: SharedMemoryTransport | RayTransport | None = None
@@ -378,10 +385,14 @@ class AsyncLearners:
 
     def pull(self) -> dict[str, dict[str, float]]:
         """Loads the latest published state of every module into ``crail``; returns, per module published
-        since the last pull, the mean of each scalar loss term over its updates since then."""
+        since the last pull, the mean of each scalar loss term over its updates since then. With
+        ``max_lag``, first waits until every module has published ``floor(allowance) - max_lag`` updates
+        (not while paused: no update starts then)."""
         self._drain()
         if self.transport is not None:
             self.transport.pull(self.crail, self.versions)
+            if self.max_lag is not None and not self.control.paused:
+                self._wait_versions(math.floor(self.control.allowance) - self.max_lag)
         logs, self._logs = self._logs, {}
         out: dict[str, dict[str, float]] = {}
         for name, rows in logs.items():
@@ -461,6 +472,20 @@ class AsyncLearners:
         if failed:
             i, how = next(iter(failed.items()))
             raise LearnerError(f"the learner of modules {self.groups[i]}{self._where(i)} stopped: {how}.")
+
+    def _wait_versions(self, least: int) -> None:
+        """Pulls until every module acts with a version of at least ``least`` updates."""
+        assert self.transport is not None
+        deadline = time.monotonic() + self.timeout
+        while any(v < least for v in self.versions.values()):
+            if time.monotonic() > deadline:
+                behind = {n: v for n, v in self.versions.items() if v < least}
+                raise LearnerError(f"the modules {behind} (name: published version) did not reach version {least} "
+                                   f"(the ceiling {math.floor(self.control.allowance)} minus max_lag={self.max_lag}) "
+                                   f"within {self.timeout} s.")
+            time.sleep(IDLE_SECONDS)
+            self._drain()
+            self.transport.pull(self.crail, self.versions)
 
     def _where(self, worker: int) -> str:
         """Where a learner ran, for its error: its Ray node, the resource that placed it there and every

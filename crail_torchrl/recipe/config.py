@@ -271,6 +271,7 @@ SCHEMA: dict[str, Check] = {
     "learner.backend": choice(BACKENDS, "backends"),
     "learner.groups": groups,
     "learner.sync_every": positive_int(),
+    "learner.max_lag": nullable(integer(0), "no bound", "an integer >= learner.sync_every - 1"),
     "learner.ray_init": mapping,
     "learner.placement": placement,
     "buffer.capacity": positive_int(),
@@ -296,7 +297,7 @@ SCHEMA: dict[str, Check] = {
 }
 # keys that a configuration may leave out: the experiment's own, and those read with a default
 OPTIONAL = ("experiment.module", "experiment.mass_change_fraction", "collector.num_envs", "collector.parallel",
-            "collector.workers", "collector.max_seconds", "eval.same_initial_states", "eval.batched")
+            "collector.workers", "collector.max_seconds", "eval.same_initial_states", "eval.batched", "learner.max_lag")
 
 
 def _leaves(tree: Any, prefix: str = "") -> list[str]:
@@ -464,6 +465,11 @@ def validate_learner(cfg: DictConfig, device: torch.device) -> None:
     if learner.mode == "async" and learner.placement is not None and learner.backend != "ray":
         raise ValueError(f"learner.placement={learner_placement(cfg)!r} chooses Ray nodes; it needs learner.backend=ray, "
                          f"got learner.backend={learner.backend!r}.")
+    max_lag = learner.get("max_lag")
+    if max_lag is not None and max_lag < learner.sync_every - 1:
+        raise ValueError(f"learner.max_lag={max_lag} must be null (no bound) or at least learner.sync_every - 1 = "
+                         f"{learner.sync_every - 1}: a module publishes its parameters every learner.sync_every="
+                         f"{learner.sync_every} updates.")
     if learner.mode == "async" and device.type != "cpu":
         raise ValueError(f"learner.mode=async runs on device=cpu only, got device={cfg.device!r}; use device=cpu.")
     if learner.mode == "async" and learner.backend == "ray":

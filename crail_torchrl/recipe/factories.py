@@ -190,4 +190,4 @@ def make_learners(cfg: DictConfig, crail: CRAIL, transitions: Any, sequences: An
     # a resumed run seeds its workers afresh: their replay samples do not repeat the first start's
     return AsyncLearners(crail, transitions, sequences, groups=learner_groups(cfg), sync_every=cfg.learner.sync_every,
                          backend=cfg.learner.backend, make_replay=make_replay, placement=learner_placement(cfg),
-                         threads=cfg.threads, seed=cfg.seed * 1_000_003 + frames)
+                         threads=cfg.threads, seed=cfg.seed * 1_000_003 + frames, max_lag=cfg.learner.get("max_lag"))

@@ -33,7 +33,8 @@ __all__ = [
 # keys that may differ when a run is resumed (a prefix ending in "." covers its group); any other
 # difference is refused. hydra.* (launcher, sweeper, output folders) is not part of the run's config.
 RESUMABLE_KEYS = ("collector.total_frames", "collector.max_seconds", "eval.", "logger.", "checkpoint.", "threads", "compile",
-                  "device", "run_dir", "learner.backend", "learner.groups", "learner.ray_init.", "learner.placement")
+                  "device", "run_dir", "learner.backend", "learner.groups", "learner.ray_init.", "learner.placement",
+                  "learner.max_lag")
 ABSENT = "<absent>"
 
 

@@ -111,6 +111,8 @@ learner:
                              # the fixed controllers together) | all (one worker) | a list of lists of module names
   sync_every: 50             # a worker publishes a module's parameters every this many of its updates (its version:
                              # its update count); the collector pulls the latest published before every batch
+  max_lag: null              # null: the collector never waits for a learner | L (>= sync_every - 1): before every
+                             # batch it waits until every module has published at least (update ceiling - L) updates
   ray_init:                  # backend=ray, no Ray instance connected yet: ray.init's arguments (null ones left out);
     address: local           # a new instance on this machine, loopback only, no dashboard. A cluster: address=auto,
     num_cpus: null           # include_dashboard=null, _node_ip_address=null, and RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=1 (docs/scale.md)
