@@ -27,7 +27,8 @@ LOOPBACK = {"node_ip_address": "127.0.0.1", "include_dashboard": False}
 TINY = [*ASYNC_TINY, "collector.total_frames=300"]  # the asynchronous learners' tiny run, to 300 frames
 # the SAC and DPG learner on the driver's node ("here"), the REINFORCE one on a worker node ("far")
 PLACED = ["learner.mode=async", "learner.backend=ray", "learner.sync_every=2",
-          "learner.groups=[[sac_rbf,dpg_rbf],[reinforce_rbf]]", "learner.placement=[here,far]"]
+          "learner.groups=[[sac_rbf,dpg_rbf],[reinforce_rbf]]", "learner.placement=[here,far]",
+          "learner.max_lag=30"]  # every module past its checkpointed count by the end of the resumed run
 
 
 def config(run_dir, *overrides):
