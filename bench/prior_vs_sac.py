@@ -294,10 +294,13 @@ def targets(rows: dict[str, dict], label: str, every: int, frames: int) -> list[
     out = []
     greedy, cpg, stock = rows.get(f"mixture (greedy) [{label}]"), rows.get(f"CPG alone [{label}]"), rows.get("stock SAC")
     if greedy and cpg:
-        ratios = {f: (greedy["means"][f], cpg["means"][f]) for f in greedy["means"]}
-        worst = min(((g / c if c else float("inf")), f) for f, (g, c) in ratios.items() if g is not None and c)
-        out.append(f"greedy mixture / CPG alone, seed means from {every:,} frames on: lowest {worst[0]:.2f} "
-                   f"(at {worst[1]:,}); target >= 0.9")
+        ratios = [(g / c, f) for f in greedy["means"] if (g := greedy["means"][f]) is not None and (c := cpg["means"][f])]
+        if ratios:  # over the evaluations that every seed has reached (a run may still be under way)
+            worst = min(ratios)
+            out.append(f"greedy mixture / CPG alone, seed means from {every:,} frames on: lowest {worst[0]:.2f} "
+                       f"(at {worst[1]:,}); target >= 0.9")
+        else:
+            out.append(f"greedy mixture / CPG alone: no evaluation from {every:,} frames on that every seed has reached")
     if greedy and stock and greedy["at_end"] is not None and stock["at_end"] is not None:
         out.append(f"at {frames:,} frames: greedy mixture {fmt(greedy['at_end'])}, stock SAC {fmt(stock['at_end'])}; "
                    f"target: at least stock's")

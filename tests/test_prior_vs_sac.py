@@ -1,6 +1,7 @@
 """bench/prior_vs_sac.py: the mixture and the module alone run through the recipe at a tiny budget, the report
 checked against the definitions computed from the run folders' own CSVs, the stock side's CSV written by hand."""
 import csv
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -76,6 +77,13 @@ def test_report_of_real_tiny_runs_against_the_definitions(tmp_path):
     assert f"cpg_sac_arbiter: greedy mixture / CPG alone, seed means from 20 frames on: lowest {lowest[0]:.2f}" in out
     assert f"AUC greedy mixture / stock SAC: {auc / 5:.2f}" in out
     assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
+    # a seed still under way (evaluated at 20 frames, not yet at 40) is shown as such, and the targets wait for it
+    shutil.copytree(runs / "cpg_sac_arbiter_s0", runs / "cpg_sac_arbiter_s1", ignore=shutil.ignore_patterns("checkpoint"))
+    for path in (runs / "cpg_sac_arbiter_s1" / "logs" / "scalars" / "eval").rglob("*.csv"):
+        path.write_text("".join(row for row in path.read_text().splitlines(keepends=True) if float(row.split(",")[0]) <= 20))
+    out = run("report", "--frames", "40", "--every", "40", "--episodes", "2", "--runs", str(runs), "--stock-dir", str(stock))
+    assert f"| mixture (greedy) [cpg_sac_arbiter] | 2 | s0 {fmt(greedy[40])}, s1 - | - ({fmt(greedy[40])} to " in out, out
+    assert "cpg_sac_arbiter: greedy mixture / CPG alone: no evaluation from 40 frames on that every seed has reached" in out
 
 
 def test_stock_without_a_torchrl_checkout_is_named(tmp_path):
