@@ -45,13 +45,6 @@ def learner(overrides: list[str]):
     return cfg, env, crail, transitions, sequences, window_buffer(cfg, crail, transitions)
 
 
-def batches(crail, transitions, sequences, windows) -> tuple:
-    """The batches one recipe update samples, in ``Training.update``'s order: ``(transitions, sequences, windows)``."""
-    seq = sample_sequences(sequences) if crail.needs("sequences") else None
-    win = sample_sequences(windows) if windows is not None else None
-    return transitions.sample() if crail.needs("transitions") else None, seq, win
-
-
 def parts(crail, transitions, sequences, windows) -> dict[str, float]:
     """One update of ``crail``, part by part, in ``CRAIL.update``'s order: seconds per part."""
     out: dict[str, float] = {}
@@ -104,14 +97,14 @@ def main(argv: list[str] | None = None) -> None:
     alone[1].close()
     sides = {"mixture": mixture, "alone": alone}
     for _, _, c, t, s, w in sides.values():  # untimed: first calls allocate
-        c.update(*batches(c, t, s, w))
+        c.update(*c.sample_batches(t, s, w))
     times: dict[str, list[float]] = {k: [] for k in sides}
     by_part: dict[str, list[float]] = {}
     rep_total: list[float] = []
     for _ in range(args.reps):
         for k, (_, _, c, t, s, w) in sides.items():
             t0 = time.perf_counter()
-            c.update(*batches(c, t, s, w))
+            c.update(*c.sample_batches(t, s, w))
             times[k].append(time.perf_counter() - t0)
         timed = parts(*mixture[2:])
         rep_total.append(sum(timed.values()))

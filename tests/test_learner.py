@@ -361,3 +361,20 @@ def test_device_places_every_network_optimiser_and_storage():
     assert set(out) == {"sac_rbf", "dpg_nn", "reinforce_base", "sine"}
     assert all(m.optimizer.state for m in crail.modules.values())
     assert {s["exp_avg"].device for m in crail.modules.values() for s in m.optimizer.state.values()} == {device}
+
+
+def test_sample_batches_draws_what_the_modules_train_on():
+    """SAC and DPG alone train on transitions: no sequence batch is drawn; with REINFORCE a batch of K sequences
+    of T steps is; windows only from a window view, as its own batch."""
+    crail, transitions, sequences = _setup(["sac-rbf", "dpg-nn"])
+    t, s, w = crail.sample_batches(transitions, sequences)
+    assert t.batch_size == torch.Size([32]) and s is None and w is None
+    crail, transitions, sequences = _setup(["sac-rbf", "reinforce-base"])
+    _, windows = make_replay_buffers(1000, 8, 2, T, sequence_sampler="window")
+    windows.extend(transitions.storage[: len(transitions)])
+    t, s, w = crail.sample_batches(transitions, sequences, windows)
+    assert t.batch_size == torch.Size([32]) and s.numel() == 2 * T and w.numel() == 2 * T
+    crail, transitions, sequences = _setup(["reinforce-base"])
+    assert crail.sample_batches(transitions, sequences)[0] is None  # no module trains on transitions
+    out = crail.update(*crail.sample_batches(transitions, sequences))
+    assert set(out) == {"reinforce_base"}

@@ -10,6 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded
 
 from crail_torchrl.learner.acting import ActingPolicy
+from crail_torchrl.learner.buffers import sample_sequences
 from crail_torchrl.learner.module import LearningModule, compile_per_instance
 from crail_torchrl.learner.module_factory import (
     DEFAULT_LR, SAC2_DEFAULTS, ModuleFactory, check_meta_parameters, grad_clips, module_name, parse_module, step_size,
@@ -280,6 +281,17 @@ class CRAIL:
         """Whether any module (or the arbiter) trains on ``"transitions"``, ``"sequences"`` or ``"windows"`` (the
         arbiter's n-step windows, :meth:`arbiter_window`)."""
         return any(m.data == data for m in self.modules.values()) or (self.arbiter is not None and data == self.arbiter_data)
+
+    def sample_batches(
+        self, transitions: Any, sequences: Any, windows: Any = None,
+    ) -> tuple[TensorDictBase | None, TensorDictBase | None, TensorDictBase | None]:
+        """The batches one :meth:`update` takes from the replay views: ``(transitions, sequences, windows)``,
+        each ``None`` where no module (nor the arbiter) trains on it, or no view is given (windows), or the
+        storage cannot serve one yet (sequences, :func:`sample_sequences`). Drawn in the order sequences,
+        windows, transitions."""
+        seq = sample_sequences(sequences) if self.needs("sequences") else None
+        win = sample_sequences(windows) if windows is not None else None
+        return transitions.sample() if self.needs("transitions") else None, seq, win
 
     @property
     def arbiter_data(self) -> str | None:

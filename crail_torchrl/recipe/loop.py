@@ -29,7 +29,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from crail_torchrl.envs import scale_body_mass
-from crail_torchrl.learner import calibrate_values, module_name, sample_sequences
+from crail_torchrl.learner import calibrate_values, module_name
 from crail_torchrl.learner.async_learners import VERSION_KEY, AsyncLearners
 from crail_torchrl.learner.checkpoint import checkpoint_info, find_checkpoint, recover_checkpoint
 from crail_torchrl.learner.run_lock import hold_run_folder
@@ -221,10 +221,7 @@ class Training:
         if self.learners is None:
             while self.update_budget >= 1:
                 self.update_budget -= 1
-                seq = sample_sequences(self.sequences) if self.crail.needs("sequences") else None
-                windows = sample_sequences(self.windows) if self.windows is not None else None
-                out = self.crail.update(self.transitions.sample() if self.crail.needs("transitions") else None, seq,
-                                        windows)
+                out = self.crail.update(*self.crail.sample_batches(self.transitions, self.sequences, self.windows))
                 self.counters["updates"] += 1
                 for name, terms in out.items():
                     for k, v in terms.items():
