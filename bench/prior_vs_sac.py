@@ -67,6 +67,8 @@ CURVES = {
     "CPG alone, with its noise": ("mixture", "cpg", "return_stochastic.csv"),
     "SAC alone": ("alone", MODULE, "return.csv"),
 }
+# the curves drawn in the figure's second panel: each policy with its own exploration
+EXPLORING = ("pi_bar (Eq. 1)", "CPG alone, with its noise", "stock SAC, stochastic")
 
 # The mixture's configuration (docs/results.md, "cpg_sac, the kept configuration"): Alg. 2's selection, one module
 # per episode; Eq. 2's values from the arbiter, 50-step targets, twin heads, trained on the windows its module acted
@@ -355,18 +357,22 @@ def figure(curves: dict, path: str, task: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 5))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5), sharey=True)
     for name, seeds in curves.items():
         frames = sorted(set.intersection(*(set(v) for v, _ in seeds.values())))
         if not frames:
             continue
+        ax = axes[1] if name.split(" [")[0] in EXPLORING else axes[0]
         table = torch.tensor([[v[f] for f in frames] for v, _ in seeds.values()])
-        line, = ax.plot(frames, table.mean(0), label=f"{name} ({len(seeds)} seeds)")
+        line, = ax.plot(frames, table.mean(0), marker=".", label=f"{name} ({len(seeds)} seeds)")
         ax.fill_between(frames, table.min(0).values, table.max(0).values, color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("frames (env steps)")
-    ax.set_ylabel("mean return")
-    ax.set_title(f"{task}: mean over seeds, band min to max")
-    ax.legend(fontsize=8)
+    for ax, title in zip(axes, ("deterministic: mean actions, the greedy mixture", "with each policy's exploration")):
+        ax.set_xlabel("frames (env steps)")
+        ax.set_title(title, fontsize=10)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean return")
+    fig.suptitle(f"{task}: mean over seeds, band min to max")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     print(f"wrote {path}")
