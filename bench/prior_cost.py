@@ -64,10 +64,8 @@ def parts(crail, transitions, sequences, windows) -> dict[str, float]:
         batch = t if module.data == "transitions" else s
         if batch is not None:
             timed(f"update {name} ({type(module.loss).__name__})", crail.update_module, name, batch)
-    arbiter_batch = t if crail.arbiter_data == "transitions" else w  # as CRAIL.update: n_steps 1 trains on transitions
-    if crail.arbiter is not None and arbiter_batch is not None:
-        if arbiter_batch is w:
-            arbiter_batch = w.reshape(-1, crail.arbiter_window)
+    arbiter_batch = crail.arbiter_batch(t, w)
+    if arbiter_batch is not None:
         timed("update the arbiter", crail.arbiter.update, arbiter_batch)
     return out
 

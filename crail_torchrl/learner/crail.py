@@ -367,12 +367,19 @@ class CRAIL:
             batch = transitions if module.data == "transitions" else sequences
             if batch is not None:
                 out[name] = self.update_module(name, batch)
-        arbiter_batch = transitions if self.arbiter_data == "transitions" else windows
+        arbiter_batch = self.arbiter_batch(transitions, windows)
         if self.arbiter is not None and arbiter_batch is not None:  # after the modules: it scores their new actions
-            if arbiter_batch is windows:
-                arbiter_batch = self._as_windows(windows)
             out["arbiter"] = self.arbiter.update(arbiter_batch)
         return out
+
+    def arbiter_batch(self, transitions: TensorDictBase | None, windows: TensorDictBase | None) -> TensorDictBase | None:
+        """What the arbiter trains on in :meth:`update`: the transitions (``n_steps`` 1), the windows as ``[B, n]``
+        (``n_steps`` n > 1), or ``None`` (no arbiter, or that data not given)."""
+        if self.arbiter is None:
+            return None
+        if self.arbiter_data == "transitions":
+            return transitions
+        return None if windows is None else self._as_windows(windows)
 
     @overload
     def add_bc_targets(self, batch: TensorDictBase | None, data: str) -> TensorDictBase | None: ...
