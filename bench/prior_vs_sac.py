@@ -69,6 +69,9 @@ CURVES = {
 }
 # the curves drawn in the figure's second panel: each policy with its own exploration
 EXPLORING = ("pi_bar (Eq. 1)", "CPG alone, with its noise", "stock SAC, stochastic")
+# one colour per policy in both panels: the mixture (greedy | pi_bar), the CPG, stock SAC
+COLOURS = {"mixture (greedy)": "C0", "pi_bar (Eq. 1)": "C0", "SAC inside the mixture": "C1", "CPG alone": "C2",
+           "CPG alone, with its noise": "C2", "SAC alone": "C3", "stock SAC": "C4", "stock SAC, stochastic": "C4"}
 
 # The mixture's configuration (docs/results.md, "cpg_sac, the kept configuration"): Alg. 2's selection, one module
 # per episode; Eq. 2's values from the arbiter, 50-step targets, twin heads, trained on the windows its module acted
@@ -362,11 +365,13 @@ def figure(curves: dict, path: str, task: str) -> None:
         frames = sorted(set.intersection(*(set(v) for v, _ in seeds.values())))
         if not frames:
             continue
-        ax = axes[1] if name.split(" [")[0] in EXPLORING else axes[0]
+        base = name.split(" [")[0]
+        ax = axes[1] if base in EXPLORING else axes[0]
         table = torch.tensor([[v[f] for f in frames] for v, _ in seeds.values()])
         # the greedy mixture acts as the CPG, then as its SAC module: drawn dashed on top so that it shows over both
         on_top = {"linestyle": "--", "linewidth": 2.5, "zorder": 5} if name.startswith("mixture (greedy)") else {}
-        line, = ax.plot(frames, table.mean(0), marker=".", label=f"{name} ({len(seeds)} seeds)", **on_top)
+        line, = ax.plot(frames, table.mean(0), marker=".", label=f"{name} ({len(seeds)} seeds)", color=COLOURS.get(base),
+                        **on_top)
         ax.fill_between(frames, table.min(0).values, table.max(0).values, color=line.get_color(), alpha=0.15)
     for ax, title in zip(axes, ("deterministic: mean actions, the greedy mixture", "with each policy's exploration")):
         ax.set_xlabel("frames (env steps)")
