@@ -11,8 +11,11 @@ more update)::
 
     python bench/prior_cost.py --reps 50
     python bench/prior_cost.py --reps 50 -- agent.arbiter.num_qvalue_nets=1
+    python bench/prior_cost.py --reps 50 --variant agent.fixed_values=skip
 
-Overrides after ``--`` apply to the mixture only.
+Overrides after ``--`` apply to the mixture only. ``--variant KEY=VALUE ...`` builds a second mixture with those
+overrides on top, trained on the same frames and timed in the same interleaved loop, so the two mixtures' ratio is
+paired too.
 """
 from __future__ import annotations
 
@@ -76,6 +79,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=2000, help="frames collected first (past T and the windows)")
     parser.add_argument("--backend", default="gymnasium", choices=["gymnasium", "dm_control"])
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--variant", nargs="+", default=None, metavar="KEY=VALUE",
+                        help="a second mixture: these hydra overrides over the mixture's, timed beside it")
     parser.add_argument("overrides", nargs="*", help="hydra overrides of the mixture (after --)")
     args = parser.parse_args(argv)
     if args.reps < 1:
@@ -85,15 +90,17 @@ def main(argv: list[str] | None = None) -> None:
               f"buffer.capacity={max(args.frames, 20_000)}", "collector.frames_per_batch=1000"]
     mixture = learner(["experiment=cpg_sac", *KEPT, *common, *args.overrides])
     alone = learner(["experiment=single", "experiment.module=sac2-nn256", *common])
+    sides = {"mixture": mixture, "alone": alone}
+    if args.variant:
+        sides["variant"] = learner(["experiment=cpg_sac", *KEPT, *common, *args.overrides, *args.variant])
     cfg, env, crail, transitions, sequences, windows = mixture
     collector = make_collector(cfg, env, crail.mixture, args.frames)
-    for data in collector:  # the same frames into both buffers
-        mixture[3].extend(data.reshape(-1))
-        alone[3].extend(data.reshape(-1))
+    for data in collector:  # the same frames into every buffer
+        for side in sides.values():
+            side[3].extend(data.reshape(-1))
     collector.shutdown()
-    env.close()
-    alone[1].close()
-    sides = {"mixture": mixture, "alone": alone}
+    for side in sides.values():
+        side[1].close()
     for _, _, c, t, s, w in sides.values():  # untimed: first calls allocate
         c.update(*c.sample_batches(t, s, w))
     times: dict[str, list[float]] = {k: [] for k in sides}
@@ -113,6 +120,9 @@ def main(argv: list[str] | None = None) -> None:
           f"thread(s), {args.reps} interleaved reps, {platform.processor() or platform.machine()}")
     print(f"mixture ({', '.join(crail.modules)}; arbiter: {crail.arbiter is not None}): {ms['mixture']:.1f} ms "
           f"(median); SAC module alone: {ms['alone']:.1f} ms; ratio {ms['mixture'] / ms['alone']:.2f}x")
+    if args.variant:
+        print(f"variant ({' '.join(args.variant)}): {ms['variant']:.1f} ms (median); {ms['variant'] / ms['alone']:.2f}x "
+              f"the SAC module alone, {ms['variant'] / ms['mixture']:.2f}x the mixture")
     total = sum(median(v) for v in by_part.values())
     print("| the mixture's update, part by part | ms (median) | share of the medians' sum |")
     print("|---|---|---|")

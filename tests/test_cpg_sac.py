@@ -174,6 +174,9 @@ def test_recent_frames_without_windows_is_refused(kwargs, message):
     (["agent.arbiter.n_steps=3", "agent.arbiter.bootstrap=max"], "agent.arbiter.n_steps=3 .* bootstrap=max"),
     (["agent.arbiter.acted_only=true", "agent.arbiter.bootstrap=mixture"],
      "agent.arbiter.acted_only=true .* needs agent.arbiter.bootstrap=module.*got mixture"),
+    (["agent.mixing_source=own", "agent.fixed_values=skip"],
+     "agent.fixed_values=skip leaves the fixed controllers' own V untrained, but agent.mixing_source=own"),
+    (["agent.fixed_values=never"], r"Unknown agent.fixed_values 'never'; valid: \['train', 'skip'\]"),
 ])
 def test_arbiter_options_that_need_another_bootstrap_are_refused_before_anything_is_written(tmp_path, overrides, message):
     with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
@@ -182,3 +185,22 @@ def test_arbiter_options_that_need_another_bootstrap_are_refused_before_anything
     with pytest.raises(ValueError, match=message):
         recipe.run(cfg)
     assert not (tmp_path / "run").exists()
+
+
+def test_skipping_the_priors_own_value_under_the_arbiter(tmp_path, recwarn):
+    """agent.fixed_values=skip: the CPG is scored by the arbiter and evaluated as before, its own V is never
+    trained (no update, no loss logged, no value at x_0 logged) and no 'never updated' warning is raised for it."""
+    with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[f"run_dir={tmp_path}", *TINY, "experiment=cpg_sac", "env.task=halfcheetah",
+                                           "agent.mixing_source=arbiter", "agent.fixed_values=skip"])
+    result = recipe.run(cfg)
+    assert result["frames"] == 40 and set(result["eval"]) == {"sac2_nn256", "cpg", "mixture", "mixture_stochastic"}
+    scalars = tmp_path / "logs" / "scalars"
+    assert (scalars / "loss" / "sac2_nn256").is_dir() and (scalars / "loss" / "arbiter").is_dir()
+    assert not (scalars / "loss" / "cpg").exists()
+    assert (scalars / "eval" / "cpg" / "discounted_return.csv").exists() and (scalars / "eval" / "cpg" / "arbiter_value.csv").exists()
+    assert not (scalars / "eval" / "cpg" / "value.csv").exists() and (scalars / "eval" / "sac2_nn256" / "value.csv").exists()
+    assert not [w for w in recwarn if "never updated" in str(w.message)]
+    _, _, crail, transitions, _ = recipe.build(cfg)
+    recipe.load_checkpoint(tmp_path, crail, transitions)
+    assert crail.modules["cpg"].num_updates == 0 and crail.modules["sac2_nn256"].num_updates > 0

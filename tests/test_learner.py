@@ -59,6 +59,35 @@ def test_one_update_trains_every_learning_module_and_no_fixed_policy():
         assert m.num_updates == 1
 
 
+@pytest.mark.parametrize("fixed_values", ["train", "skip"])
+def test_under_the_arbiter_a_fixed_controllers_own_v_trains_or_is_skipped(fixed_values):
+    """fixed_values="skip" (arbiter only): Eq. 2 reads the arbiter's scores, so update() leaves the fixed
+    controller out (its V unchanged, no update counted) and no sequence batch is drawn for it; "train" is the paper's."""
+    crail, transitions, sequences = _setup(["sac2-rbf"], fixed=True, mixing_source="arbiter", fixed_values=fixed_values,
+                                           arbiter_kwargs={"preset": "BASE"})
+    fixed = crail.modules["sine"]
+    before = _snapshot(fixed)
+    assert crail.needs("sequences") is (fixed_values == "train") and crail.needs("transitions")
+    batches = crail.sample_batches(transitions, sequences)
+    assert (batches[1] is None) is (fixed_values == "skip")
+    out = crail.update(*batches)
+    assert crail.modules["sac2_rbf"].num_updates == 1 and crail.arbiter.num_updates == 1
+    if fixed_values == "skip":
+        assert set(out) == {"sac2_rbf", "arbiter"} and fixed.num_updates == 0 and not _changed(before, fixed)
+    else:
+        assert "sine" in out and fixed.num_updates == 1
+        assert {k.split(".")[0] for k in _changed(before, fixed)} == {"value_network_params"}
+
+
+def test_skipping_the_fixed_values_needs_the_arbiter_and_names_the_choices():
+    spec = Bounded(-1.0, 1.0, (2,))
+    sine = {"sine": FixedPolicy(lambda obs: torch.sin(obs[..., :2]), spec)}
+    with pytest.raises(ValueError, match=r"fixed_values='skip' .* mixing_source='own' weighs every module by its own V_i"):
+        CRAIL.build(["sac2-rbf"], 3, spec, fixed=sine, fixed_values="skip")
+    with pytest.raises(ValueError, match=r"Unknown fixed_values 'never'; valid: \['train', 'skip'\]"):
+        CRAIL.build(["sac2-rbf"], 3, spec, fixed=sine, mixing_source="arbiter", fixed_values="never")
+
+
 def test_modules_update_independently():
     crail, transitions, sequences = _setup(["sac-rbf", "dpg-rbf"])
     before = {n: _snapshot(m) for n, m in crail.modules.items()}

@@ -14,8 +14,9 @@ def run(*args, check=True):
 
 
 def test_the_kept_mixture_is_timed_against_the_module_alone_part_by_part():
-    out = run("--reps", "1", "--frames", "1000").stdout
+    out = run("--reps", "1", "--frames", "1000", "--variant", "agent.fixed_values=skip").stdout
     assert "mixture (sac2_nn256, cpg; arbiter: True)" in out, out
+    assert "variant (agent.fixed_values=skip): " in out and "x the mixture\n" in out, out  # timed beside it
     assert "SAC module alone:" in out and "x\n" in out, out
     for part in ["sample transitions", "sample sequences", "sample windows of 50", "BC targets",
                  "update sac2_nn256 (SACBCLoss)", "update cpg (ISReinforceLoss)", "update the arbiter"]:

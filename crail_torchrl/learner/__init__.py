@@ -6,7 +6,7 @@ from crail_torchrl.learner.calibration import calibrate_values, returns_to_go, t
 from crail_torchrl.learner.buffers import (SEQUENCE_SAMPLERS, CheckedReplayBuffer, make_replay_buffers, make_window_buffer,
                                           sample_sequences)
 from crail_torchrl.learner.crail import (
-    ARBITER_DEFAULTS, CRAIL, DEFAULT_LR, MIXING_SOURCES, PAPER_MODULES, grad_clips, module_name, parse_module, step_size,
+    ARBITER_DEFAULTS, CRAIL, DEFAULT_LR, FIXED_VALUES, MIXING_SOURCES, PAPER_MODULES, grad_clips, module_name, parse_module, step_size,
     step_sizes,
 )
 from crail_torchrl.learner.module_factory import META_PARAMETERS, ModuleFactory
@@ -24,6 +24,7 @@ __all__ = [
     "CheckedReplayBuffer",
     "DEFAULT_LR",
     "EpisodeWindowSampler",
+    "FIXED_VALUES",
     "LearnerError",
     "LearningModule",
     "META_PARAMETERS",

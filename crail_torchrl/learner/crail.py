@@ -28,6 +28,7 @@ __all__ = ["ARBITER_DEFAULTS", "CRAIL", "DEFAULT_LR", "MIXING_SOURCES", "PAPER_M
 PAPER_MODULES = ("sac-nn", "sac-rbf", "dpg-nn", "dpg-rbf", "reinforce-nn", "reinforce-rbf")
 # where Eq. 2's values come from: each module's own V_i (the paper's) or one critic scoring every module
 MIXING_SOURCES = ("own", "arbiter")
+FIXED_VALUES = ("train", "skip")  # a fixed controller's own V (Eq. 7): trained, or left out where Eq. 2 does not read it
 # the arbiter's defaults (ArbiterLoss): one (256, 256) Q head scoring each module's mean action
 ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "module", "scale": "none",
                     "gap_decay": 0.99, "n_steps": 1, "acted_only": False, "recent_frames": 0}
@@ -66,13 +67,21 @@ class CRAIL:
         factory (ModuleFactory, optional): builds modules from descriptions for :meth:`add_module`
             (:meth:`build` gives one). arbiter_kwargs (mapping, optional): the arbiter's options
             (``ARBITER_DEFAULTS``), to rebuild it over a new set of modules.
+        fixed_values (str): ``"train"`` (every fixed controller's own V by Eq. 7, the paper's) or ``"skip"``
+            (with an arbiter only, whose scores replace them in Eq. 2: :meth:`update` leaves the fixed
+            controllers out, and no sequence batch is drawn for them). Defaults to ``"train"``.
     """
 
     def __init__(
         self, modules: Sequence[LearningModule], mixture: MixtureActor, seq_len: int, compile: bool = False,
         bc_states: int | None = None, arbiter: LearningModule | None = None, factory: ModuleFactory | None = None,
-        arbiter_kwargs: Mapping[str, Any] | None = None,
+        arbiter_kwargs: Mapping[str, Any] | None = None, fixed_values: str = "train",
     ) -> None:
+        if fixed_values not in FIXED_VALUES:
+            raise ValueError(f"Unknown fixed_values {fixed_values!r}; valid: {list(FIXED_VALUES)}.")
+        if fixed_values == "skip" and arbiter is None:
+            raise ValueError("fixed_values='skip' leaves the fixed controllers' own V untrained, but without an arbiter "
+                             "Eq. 2 weighs every module by its own V_i: use fixed_values='train' or mixing_source='arbiter'.")
         if bc_states is not None and (isinstance(bc_states, bool) or not isinstance(bc_states, int) or bc_states < 1):
             raise ValueError(f"bc_states must be None (every state) or an integer >= 1, got {bc_states!r}.")
         self.modules = {m.name: m for m in modules}
@@ -80,6 +89,7 @@ class CRAIL:
         self.mixture = mixture
         self.factory = factory  # builds the modules added later (add_module) as the first ones were
         self.arbiter_kwargs = None if arbiter_kwargs is None else dict(arbiter_kwargs)
+        self.fixed_values = fixed_values  # "skip": update() leaves out the fixed controllers (their V is unread)
         self.descriptions: dict[str, str] = {}  # name -> description of the modules built from one
         self.retired: dict[str, LearningModule] = {}  # retired modules, kept (and checkpointed) for their history
         self.initial = list(self.modules)  # the set it was built with: a checkpoint's changes start from it
@@ -129,6 +139,7 @@ class CRAIL:
         device: torch.device | str | None = None,
         bc_states: int | None = None,
         module_options: Mapping[str, Mapping[str, Any]] | None = None,
+        fixed_values: str = "train",
     ) -> "CRAIL":
         """Builds the modules from a short description.
 
@@ -194,6 +205,9 @@ class CRAIL:
                 ``lr``, ``tau`` and ``max_grad_norm`` (docs/learner.md, "Meta-parameters per module").
                 Two modules of one kind need labels: ``["sac2-nn256:short", "sac2-nn256:long"]``
                 are ``sac2_nn256_short`` and ``sac2_nn256_long``.
+            fixed_values (str): ``"train"`` (default, the paper's: every fixed controller's own V, Eq. 7) or
+                ``"skip"`` (with ``mixing_source="arbiter"`` only: Eq. 2 reads the arbiter's scores, so the
+                fixed controllers' own V are left untrained, as is the sequence batch drawn for them).
 
         Examples:
             >>> from torchrl.data import Bounded
@@ -213,6 +227,12 @@ class CRAIL:
             raise ValueError(f"seq_len must be >= 1, got {seq_len!r}.")
         if mixing_source not in MIXING_SOURCES:
             raise ValueError(f"Unknown mixing_source {mixing_source!r}; valid: {list(MIXING_SOURCES)}.")
+        if fixed_values not in FIXED_VALUES:
+            raise ValueError(f"Unknown fixed_values {fixed_values!r}; valid: {list(FIXED_VALUES)}.")
+        if fixed_values == "skip" and mixing_source != "arbiter":
+            raise ValueError(f"fixed_values='skip' leaves the fixed controllers' own V untrained, but mixing_source="
+                             f"{mixing_source!r} weighs every module by its own V_i (Eq. 2): use fixed_values='train' "
+                             f"or mixing_source='arbiter'.")
         unknown = sorted(set(arbiter_kwargs or {}) - set(ARBITER_DEFAULTS))
         if unknown:
             raise ValueError(f"Unknown arbiter options {unknown}; valid: {sorted(ARBITER_DEFAULTS)}.")
@@ -261,7 +281,7 @@ class CRAIL:
             hold_steps=hold_steps,
         ).to(device)  # its own state is the offsets b of Eq. 2; the components were moved with their losses
         crail = cls(learning, mixture, seq_len, compile, bc_states, arbiter, factory,
-                    arbiter_kwargs if mixing_source == "arbiter" else None)
+                    arbiter_kwargs if mixing_source == "arbiter" else None, fixed_values)
         crail.descriptions = {module_name(d): d for d in modules}
         return crail
 
@@ -280,7 +300,12 @@ class CRAIL:
     def needs(self, data: str) -> bool:
         """Whether any module (or the arbiter) trains on ``"transitions"``, ``"sequences"`` or ``"windows"`` (the
         arbiter's n-step windows, :meth:`arbiter_window`)."""
-        return any(m.data == data for m in self.modules.values()) or (self.arbiter is not None and data == self.arbiter_data)
+        return (any(m.data == data for m in self.modules.values() if self.trains(m))
+                or (self.arbiter is not None and data == self.arbiter_data))
+
+    def trains(self, module: LearningModule) -> bool:
+        """Whether :meth:`update` trains ``module``: every module, but a fixed controller under ``fixed_values="skip"``."""
+        return not (module.algorithm == "fixed" and self.fixed_values == "skip")
 
     def sample_batches(
         self, transitions: Any, sequences: Any, windows: Any = None,
@@ -352,7 +377,8 @@ class CRAIL:
         self, transitions: TensorDictBase | None = None, sequences: TensorDictBase | None = None,
         windows: TensorDictBase | None = None,
     ) -> dict[str, TensorDictBase]:
-        """Trains every module once: transitions for SAC/DPG, sequences for REINFORCE and fixed V, and the arbiter
+        """Trains every module once: transitions for SAC/DPG, sequences for REINFORCE and fixed V (unless
+        ``fixed_values="skip"``), and the arbiter
         on transitions, or on ``windows`` (``[B, n]`` or a flat batch of B * n steps) when its ``n_steps`` is n > 1.
 
         A module whose data is not given is left out (for example REINFORCE
@@ -365,7 +391,7 @@ class CRAIL:
         out = {}
         for name, module in self.modules.items():
             batch = transitions if module.data == "transitions" else sequences
-            if batch is not None:
+            if batch is not None and self.trains(module):
                 out[name] = self.update_module(name, batch)
         arbiter_batch = self.arbiter_batch(transitions, windows)
         if self.arbiter is not None and arbiter_batch is not None:  # after the modules: it scores their new actions

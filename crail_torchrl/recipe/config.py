@@ -19,7 +19,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from crail_torchrl.envs import BACKENDS as ENV_BACKENDS
 from crail_torchrl.envs import resolve_task
-from crail_torchrl.learner import MIXING_SOURCES, SEQUENCE_SAMPLERS, module_name, parse_module, tail_horizon
+from crail_torchrl.learner import FIXED_VALUES, MIXING_SOURCES, SEQUENCE_SAMPLERS, module_name, parse_module, tail_horizon
 from crail_torchrl.learner.module_factory import META_PARAMETERS, check_meta_parameters
 from crail_torchrl.learner.module_schedule import ModuleSchedule
 from crail_torchrl.learner.async_learners import BACKENDS, check_placement, resolve_groups
@@ -239,6 +239,7 @@ SCHEMA: dict[str, Check] = {
     "agent.num_qvalue_nets": positive_int(),
     "agent.mixing_value": choice(MIXING_VALUES, "mixing values"),
     "agent.mixing_source": choice(MIXING_SOURCES),
+    "agent.fixed_values": choice(FIXED_VALUES),
     "agent.arbiter.preset": choice(tuple(PRESETS)),
     "agent.arbiter.num_qvalue_nets": integer(1),
     "agent.arbiter.samples": integer(0),
@@ -418,7 +419,8 @@ def validate_interleaved(cfg: DictConfig, num_envs: int, workers: int) -> None:
 
 
 def validate_calibration(cfg: DictConfig) -> None:
-    """``agent.calibrate`` against the evaluation's length, the mixing source and the learner's mode."""
+    """``agent.calibrate`` against the evaluation's length, the mixing source and the learner's mode; the
+    options that need the arbiter (``agent.fixed_values=skip``, ``agent.arbiter.*``) against its presence."""
     every = cfg.agent.calibrate.every_frames
     horizon = tail_horizon(cfg.agent.gamma) if every else 0  # the calibration's own cut-off
     if cfg.eval.max_episode_steps < horizon:
@@ -430,6 +432,10 @@ def validate_calibration(cfg: DictConfig) -> None:
     if cfg.agent.mixing_source == "arbiter" and every:
         raise ValueError("agent.calibrate.every_frames > 0 corrects each module's own V_i, but agent.mixing_source=arbiter "
                          "scores every module with one critic: set agent.calibrate.every_frames=0 or agent.mixing_source=own.")
+    if cfg.agent.get("fixed_values", "train") == "skip" and cfg.agent.mixing_source != "arbiter":
+        raise ValueError(f"agent.fixed_values=skip leaves the fixed controllers' own V untrained, but agent.mixing_source="
+                         f"{cfg.agent.mixing_source} weighs every module by its own V_i (Eq. 2): set agent.fixed_values=train "
+                         "or agent.mixing_source=arbiter.")
     arbiter = cfg.agent.arbiter
     if cfg.agent.mixing_source == "arbiter" and arbiter.n_steps > 1 and arbiter.bootstrap == "max":
         raise ValueError(f"agent.arbiter.n_steps={arbiter.n_steps} follows the policy that acted (agent.arbiter.bootstrap="

@@ -153,15 +153,17 @@ def episode_seeds(seed: int, episodes: int) -> list[int]:
 def value_calibration(crail: CRAIL, rollouts: dict[str, list[TensorDictBase]], gamma: float) -> dict[str, dict]:
     """For every module: the mean over its evaluation episodes of its own mixing value V_i(x_0) at the first
     state (what Eq. 2 compares) and of the discounted return G_0 it then collected. A V_i far above G_0 is
-    an optimistic value, which draws the mixing weight onto module i."""
+    an optimistic value, which draws the mixing weight onto module i. A fixed controller whose V the learner
+    leaves untrained (``fixed_values="skip"``) has no ``"value"``."""
     out = {}
     for i, (name, episodes) in enumerate(rollouts.items()):
         if not episodes:
             continue
         first = torch.stack([td[0] for td in episodes])
-        values = crail.mixture.state_values(first)[..., i]
         g0 = [returns_to_go(td["next", "reward"], gamma)[0].item() for td in episodes]
-        out[name] = {"value": values.mean().item(), "discounted_return": sum(g0) / len(g0)}
+        out[name] = {"discounted_return": sum(g0) / len(g0)}
+        if crail.trains(crail.modules[name]):
+            out[name]["value"] = crail.mixture.state_values(first)[..., i].mean().item()
         if crail.mixture.scorer is not None:  # the arbiter's score of the module's action at x_0, against the same G_0
             out[name]["arbiter_value"] = crail.mixture.scorer.module_values(first)[..., i].mean().item()
     return out

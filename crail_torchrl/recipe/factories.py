@@ -71,7 +71,7 @@ def make_crail(cfg: DictConfig, env: Any) -> CRAIL:
         max_grad_norm=({str(key).replace("_", "-"): value for key, value in agent.max_grad_norm.items()}
                        if isinstance(agent.max_grad_norm, DictConfig) else agent.max_grad_norm),
         compile=cfg.compile, device=cfg.device, bc_states=agent.bc_states,
-        module_options=initial_module_options(cfg),
+        module_options=initial_module_options(cfg), fixed_values=agent.get("fixed_values", "train"),
     )
 
 

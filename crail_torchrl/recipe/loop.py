@@ -364,7 +364,8 @@ class Training:
 
     def _warn_idle(self) -> None:
         """A warning naming the sequence modules that were never updated, and why."""
-        idle = [n for n, m in self.crail.modules.items() if m.data == "sequences" and m.num_updates == 0]
+        idle = [n for n, m in self.crail.modules.items()
+                if m.data == "sequences" and m.num_updates == 0 and self.crail.trains(m)]
         if not idle or self.counters["updates"] == 0:
             return
         agent = self.cfg.agent

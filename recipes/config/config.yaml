@@ -53,6 +53,8 @@ agent:
                              # alpha * H / (1 - gamma); over-corrects early in training: docs/losses.md); own only
   mixing_source: own         # where Eq. 2's values come from: own (each module's own V_i, the paper's) | arbiter
                              # (one critic Q scores every module's action, trained on the buffer: docs/learner.md)
+  fixed_values: train        # a fixed controller's own V (Eq. 7): train (the paper's) | skip (mixing_source=arbiter
+                             # only: Eq. 2 reads the arbiter's scores, so its V would go unread; docs/learner.md)
   arbiter:                   # mixing_source=arbiter: its critic and how its scores become weights
     preset: NN256            # its Q network: NN256 (256, 256) | NN (400, 300) | RBF | ...
     num_qvalue_nets: 1       # Q heads; scores and targets take their minimum (pessimism) when > 1
