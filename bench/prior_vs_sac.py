@@ -370,8 +370,8 @@ def figure(curves: dict, path: str, task: str) -> None:
         table = torch.tensor([[v[f] for f in frames] for v, _ in seeds.values()])
         # the greedy mixture acts as the CPG, then as its SAC module: drawn dashed on top so that it shows over both
         on_top = {"linestyle": "--", "linewidth": 2.5, "zorder": 5} if name.startswith("mixture (greedy)") else {}
-        line, = ax.plot(frames, table.mean(0), marker=".", label=f"{name} ({len(seeds)} seeds)", color=COLOURS.get(base),
-                        **on_top)
+        label = f"{name} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})"
+        line, = ax.plot(frames, table.mean(0), marker=".", label=label, color=COLOURS.get(base), **on_top)
         ax.fill_between(frames, table.min(0).values, table.max(0).values, color=line.get_color(), alpha=0.15)
     for ax, title in zip(axes, ("deterministic: mean actions, the greedy mixture", "with each policy's exploration")):
         ax.set_xlabel("frames (env steps)")
