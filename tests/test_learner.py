@@ -82,7 +82,7 @@ def test_under_the_arbiter_a_fixed_controllers_own_v_trains_or_is_skipped(fixed_
 def test_skipping_the_fixed_values_needs_the_arbiter_and_names_the_choices():
     spec = Bounded(-1.0, 1.0, (2,))
     sine = {"sine": FixedPolicy(lambda obs: torch.sin(obs[..., :2]), spec)}
-    with pytest.raises(ValueError, match=r"fixed_values='skip' .* mixing_source='own' weighs every module by its own V_i"):
+    with pytest.raises(ValueError, match=r"fixed_values='skip' .* \(mixing_source='own'\) Eq. 2 weighs every module by its own V_i"):
         CRAIL.build(["sac2-rbf"], 3, spec, fixed=sine, fixed_values="skip")
     with pytest.raises(ValueError, match=r"Unknown fixed_values 'never'; valid: \['train', 'skip'\]"):
         CRAIL.build(["sac2-rbf"], 3, spec, fixed=sine, mixing_source="arbiter", fixed_values="never")

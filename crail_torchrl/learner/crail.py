@@ -21,7 +21,7 @@ from crail_torchrl.networks import PRESETS, NormalizedRBF, fit_rbf_inputs
 from crail_torchrl.objectives.bc_targets import pick_states, sample_bc_targets, write_bc_targets
 from crail_torchrl.utils import check_coef
 
-__all__ = ["ARBITER_DEFAULTS", "CRAIL", "DEFAULT_LR", "MIXING_SOURCES", "PAPER_MODULES",
+__all__ = ["ARBITER_DEFAULTS", "CRAIL", "DEFAULT_LR", "FIXED_VALUES", "MIXING_SOURCES", "PAPER_MODULES",
            "grad_clips", "module_name", "parse_module", "step_size", "step_sizes"]
 
 # section 4.1: {SAC, DPG, REINFORCE} x {NN, RBF}
@@ -81,7 +81,8 @@ class CRAIL:
             raise ValueError(f"Unknown fixed_values {fixed_values!r}; valid: {list(FIXED_VALUES)}.")
         if fixed_values == "skip" and arbiter is None:
             raise ValueError("fixed_values='skip' leaves the fixed controllers' own V untrained, but without an arbiter "
-                             "Eq. 2 weighs every module by its own V_i: use fixed_values='train' or mixing_source='arbiter'.")
+                             "(mixing_source='own') Eq. 2 weighs every module by its own V_i: use fixed_values='train' or "
+                             "mixing_source='arbiter'.")
         if bc_states is not None and (isinstance(bc_states, bool) or not isinstance(bc_states, int) or bc_states < 1):
             raise ValueError(f"bc_states must be None (every state) or an integer >= 1, got {bc_states!r}.")
         self.modules = {m.name: m for m in modules}
@@ -227,12 +228,6 @@ class CRAIL:
             raise ValueError(f"seq_len must be >= 1, got {seq_len!r}.")
         if mixing_source not in MIXING_SOURCES:
             raise ValueError(f"Unknown mixing_source {mixing_source!r}; valid: {list(MIXING_SOURCES)}.")
-        if fixed_values not in FIXED_VALUES:
-            raise ValueError(f"Unknown fixed_values {fixed_values!r}; valid: {list(FIXED_VALUES)}.")
-        if fixed_values == "skip" and mixing_source != "arbiter":
-            raise ValueError(f"fixed_values='skip' leaves the fixed controllers' own V untrained, but mixing_source="
-                             f"{mixing_source!r} weighs every module by its own V_i (Eq. 2): use fixed_values='train' "
-                             f"or mixing_source='arbiter'.")
         unknown = sorted(set(arbiter_kwargs or {}) - set(ARBITER_DEFAULTS))
         if unknown:
             raise ValueError(f"Unknown arbiter options {unknown}; valid: {sorted(ARBITER_DEFAULTS)}.")
