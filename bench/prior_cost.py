@@ -65,7 +65,7 @@ def parts(crail, transitions, sequences, windows) -> dict[str, float]:
                  ["transitions", "sequences"])
     for name, module in crail.modules.items():
         batch = t if module.data == "transitions" else s
-        if batch is not None:
+        if batch is not None and crail.trains(module):  # as CRAIL.update: fixed_values="skip" leaves fixed controllers out
             timed(f"update {name} ({type(module.loss).__name__})", crail.update_module, name, batch)
     arbiter_batch = crail.arbiter_batch(t, w)
     if arbiter_batch is not None:
