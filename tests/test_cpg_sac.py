@@ -160,6 +160,8 @@ def test_recent_arbiter_windows_in_the_recipe(tmp_path):
 @pytest.mark.parametrize("kwargs,message", [
     ({"recent_frames": 100}, "recent_frames=100 .* n_steps=1 trains on single transitions"),
     ({"recent_frames": -1, "n_steps": 5}, "recent_frames must be an integer >= 0.*-1"),
+    ({"gamma": 1.5}, r"arbiter gamma must be None \(the learner's gamma=0.99\) or a number in \(0, 1\], got 1.5"),
+    ({"gamma": "long"}, r"arbiter gamma must be .* got 'long'"),
 ])
 def test_recent_frames_without_windows_is_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -177,6 +179,7 @@ def test_recent_frames_without_windows_is_refused(kwargs, message):
     (["agent.mixing_source=own", "agent.fixed_values=skip"],
      "agent.fixed_values=skip leaves the fixed controllers' own V untrained, but agent.mixing_source=own"),
     (["agent.fixed_values=never"], r"Unknown agent.fixed_values 'never'; valid: \['train', 'skip'\]"),
+    (["agent.arbiter.gamma=0"], r"agent.arbiter.gamma must be null \(agent.gamma\) or a number in \(0, 1\], got 0"),
 ])
 def test_arbiter_options_that_need_another_bootstrap_are_refused_before_anything_is_written(tmp_path, overrides, message):
     with initialize_config_dir(config_dir=str(recipe.CONFIG_DIR), version_base="1.3"):

@@ -94,6 +94,34 @@ def test_value_calibration_compares_each_module_value_with_its_own_return(tmp_pa
         assert out[name]["discounted_return"] == pytest.approx(sum(by_hand_g) / 2, rel=1e-6)
 
 
+def test_value_calibration_discounts_the_arbiters_return_at_its_own_gamma(tmp_path):
+    """agent.arbiter.gamma=0.5 beside agent.gamma=0.9: the arbiter's G_0 is discounted at 0.5, each
+    module's at 0.9, and the arbiter's score is its Q at (x_0, the module's mean action)."""
+    cfg = config(tmp_path, "experiment=crail", "experiment.modules=[sac-rbf,dpg-nn]", "agent.mixing_source=arbiter",
+                 "agent.arbiter.preset=BASE", "agent.gamma=0.9", "agent.arbiter.gamma=0.5")
+    _, eval_env, crail, _, _ = recipe.build(cfg)
+    assert crail.arbiter.loss.gamma == 0.5
+    rollouts = {name: recipe.eval_rollouts(m.actor, eval_env, 2, 7) for name, m in crail.modules.items()}
+    out = recipe.value_calibration(crail, rollouts, 0.9)
+    for i, name in enumerate(crail.modules):
+        rewards = [td["next", "reward"].reshape(-1).tolist() for td in rollouts[name]]
+        by_hand = {g: sum(sum(g**t * r for t, r in enumerate(rs)) for rs in rewards) / 2 for g in (0.9, 0.5)}
+        assert out[name]["discounted_return"] == pytest.approx(by_hand[0.9], rel=1e-6)
+        assert out[name]["arbiter_discounted_return"] == pytest.approx(by_hand[0.5], rel=1e-6)
+        assert by_hand[0.9] != pytest.approx(by_hand[0.5])
+        first = torch.stack([td[0] for td in rollouts[name]])
+        mean_action = torch.tanh(crail.modules[name].actor.dist_params(first)[0])
+        q = crail.arbiter.loss.qvalue_network(first.select("observation").set("action", mean_action))
+        assert out[name]["arbiter_value"] == pytest.approx(q.get("state_action_value")[..., i].mean().item(), rel=1e-5)
+    # one discount for both: no second return
+    cfg = config(tmp_path / "same", "experiment=crail", "experiment.modules=[sac-rbf,dpg-nn]",
+                 "agent.mixing_source=arbiter", "agent.arbiter.preset=BASE", "agent.gamma=0.9")
+    _, eval_env, crail, _, _ = recipe.build(cfg)
+    assert crail.arbiter.loss.gamma == 0.9
+    rollouts = {name: recipe.eval_rollouts(m.actor, eval_env, 1, 5) for name, m in crail.modules.items()}
+    assert all("arbiter_discounted_return" not in v for v in recipe.value_calibration(crail, rollouts, 0.9).values())
+
+
 @pytest.mark.parametrize("backend", ["gymnasium", "dm_control"])
 def test_every_family_runs(tmp_path, backend):
     for task in ["hopper", "walker2d", "ant"]:

@@ -31,7 +31,7 @@ MIXING_SOURCES = ("own", "arbiter")
 FIXED_VALUES = ("train", "skip")  # a fixed controller's own V (Eq. 7): trained, or left out where Eq. 2 does not read it
 # the arbiter's defaults (ArbiterLoss): one (256, 256) Q head scoring each module's mean action
 ARBITER_DEFAULTS = {"preset": "NN256", "num_qvalue_nets": 1, "samples": 0, "bootstrap": "module", "scale": "none",
-                    "gap_decay": 0.99, "n_steps": 1, "acted_only": False, "recent_frames": 0}
+                    "gap_decay": 0.99, "n_steps": 1, "acted_only": False, "recent_frames": 0, "gamma": None}
 def warn_without_explorer(modules: Any, when: str = "") -> None:
     """Warns when every module is deterministic (DPG or fixed controllers): section 3.2.3 needs one to explore."""
     if not any(isinstance(m.actor, StochasticActor) for m in modules):
@@ -184,7 +184,8 @@ class CRAIL:
                 ``scale``, ``gap_decay``, ``n_steps`` (> 1: it trains on windows of that many
                 steps, :meth:`update`'s ``windows``), ``acted_only`` (each head fitted at its
                 own module's steps only), ``recent_frames`` (> 0, with ``n_steps > 1``: its windows start
-                among the last that many stored steps, :attr:`arbiter_recent`; 0: anywhere); its step
+                among the last that many stored steps, :attr:`arbiter_recent`; 0: anywhere), ``gamma`` (its
+                own discount, the horizon over which it ranks the modules; ``None``: ``gamma``); its step
                 size is ``lr["arbiter"]``.
             reinforce_kwargs (mapping): extra ``ISReinforceLoss`` arguments
                 (``weighting``, ``truncation``, ``baseline``).
@@ -239,6 +240,11 @@ class CRAIL:
             raise ValueError(f"arbiter recent_frames={recent} draws the n-step windows from the newest steps, but n_steps="
                              f"{arbiter_kwargs['n_steps']} trains on single transitions, whose TD(0) target bootstraps with "
                              "each module's current action; set n_steps > 1 or recent_frames=0.")
+        own_gamma = arbiter_kwargs["gamma"]
+        if own_gamma is not None and (isinstance(own_gamma, bool) or not isinstance(own_gamma, (int, float))
+                                      or not 0.0 < own_gamma <= 1.0):
+            raise ValueError(f"arbiter gamma must be None (the learner's gamma={gamma}) or a number in (0, 1], "
+                             f"got {own_gamma!r}.")
         if str(arbiter_kwargs["preset"]).upper() not in PRESETS:
             raise ValueError(f"Unknown arbiter preset {arbiter_kwargs['preset']!r}; valid: {sorted(PRESETS)}.")
         lrs = step_sizes(lr)

@@ -204,14 +204,16 @@ class ModuleFactory:
     def arbiter(self, options: Mapping[str, Any], actors: Sequence[torch.nn.Module], names: Sequence[str],
                 beta: float) -> LearningModule:
         """The arbiter (``mixing_source="arbiter"``): one critic over ``actors``, with ``options`` as
-        ``ARBITER_DEFAULTS`` (its ``preset``, ``bootstrap``, ...), trained at the learner's discount and rate."""
+        ``ARBITER_DEFAULTS`` (its ``preset``, ``bootstrap``, ...), trained at the learner's rate and at its own
+        ``gamma`` (``None``: the learner's discount)."""
         options = dict(options)
         preset = str(options.pop("preset")).upper()
         options.pop("recent_frames", None)  # how its windows are sampled (CRAIL.arbiter_recent), not the loss's
+        gamma = options.pop("gamma", None)  # its value estimator's, below
         outputs = len(actors) if options["bootstrap"] == "module" else 1
         critic = make_critic(preset, "Q", self.obs_dim, self.action_spec.shape[-1], outputs=outputs)
         loss = ArbiterLoss(critic, list(actors), beta=beta, names=list(names), **options).to(self.device)
-        loss.make_value_estimator(gamma=self.gamma)
+        loss.make_value_estimator(gamma=self.gamma if gamma is None else float(gamma))
         return LearningModule(
             "arbiter", "arbiter", loss.qvalue_network, loss,
             torch.optim.Adam(loss.parameters(), lr=step_size(self.lrs, "arbiter", preset), fused=True),

@@ -249,6 +249,7 @@ SCHEMA: dict[str, Check] = {
     "agent.arbiter.n_steps": integer(1),
     "agent.arbiter.acted_only": boolean(),
     "agent.arbiter.recent_frames": integer(0),
+    "agent.arbiter.gamma": nullable(number(0.0, strict=True, below=1.0, closed=True), "agent.gamma", "a number in (0, 1]"),
     "agent.calibrate.every_frames": integer(0),
     "agent.calibrate.episodes": integer(1),
     "agent.weighting": choice(WEIGHTINGS, "weightings"),
@@ -298,7 +299,8 @@ SCHEMA: dict[str, Check] = {
 }
 # keys that a configuration may leave out: the experiment's own, and those read with a default
 OPTIONAL = ("experiment.module", "experiment.mass_change_fraction", "collector.num_envs", "collector.parallel",
-            "collector.workers", "collector.max_seconds", "eval.same_initial_states", "eval.batched", "learner.max_lag")
+            "collector.workers", "collector.max_seconds", "eval.same_initial_states", "eval.batched", "learner.max_lag",
+            "agent.arbiter.gamma")
 
 
 def _leaves(tree: Any, prefix: str = "") -> list[str]:

@@ -154,19 +154,28 @@ def value_calibration(crail: CRAIL, rollouts: dict[str, list[TensorDictBase]], g
     """For every module: the mean over its evaluation episodes of its own mixing value V_i(x_0) at the first
     state (what Eq. 2 compares) and of the discounted return G_0 it then collected. A V_i far above G_0 is
     an optimistic value, which draws the mixing weight onto module i. A fixed controller whose V the learner
-    leaves untrained (``fixed_values="skip"``) has no ``"value"``."""
+    leaves untrained (``fixed_values="skip"``) has no ``"value"``. With an arbiter: its score of the module's
+    action at x_0 (``"arbiter_value"``), and where its discount is not ``gamma``, the G_0 at its discount
+    that the score estimates (``"arbiter_discounted_return"``)."""
+    scorer = crail.mixture.scorer
     out = {}
     for i, (name, episodes) in enumerate(rollouts.items()):
         if not episodes:
             continue
         first = torch.stack([td[0] for td in episodes])
-        g0 = [returns_to_go(td["next", "reward"], gamma)[0].item() for td in episodes]
-        out[name] = {"discounted_return": sum(g0) / len(g0)}
+        out[name] = {"discounted_return": mean_first_return(episodes, gamma)}
         if crail.trains(crail.modules[name]):
             out[name]["value"] = crail.mixture.state_values(first)[..., i].mean().item()
-        if crail.mixture.scorer is not None:  # the arbiter's score of the module's action at x_0, against the same G_0
-            out[name]["arbiter_value"] = crail.mixture.scorer.module_values(first)[..., i].mean().item()
+        if scorer is not None:
+            out[name]["arbiter_value"] = scorer.module_values(first)[..., i].mean().item()
+            if scorer.gamma != gamma:
+                out[name]["arbiter_discounted_return"] = mean_first_return(episodes, scorer.gamma)
     return out
+
+
+def mean_first_return(episodes: list[TensorDictBase], gamma: float) -> float:
+    """The mean over ``episodes`` of G_0 = sum_t gamma^t r_t."""
+    return sum(returns_to_go(td["next", "reward"], gamma)[0].item() for td in episodes) / len(episodes)
 
 
 def evaluate_all(crail: CRAIL, env: Any, cfg: DictConfig, videos: EvalVideos | None = None,
@@ -200,7 +209,8 @@ def evaluate_all(crail: CRAIL, env: Any, cfg: DictConfig, videos: EvalVideos | N
 
 def log_evaluation(logger: RunLogger, returns: dict[str, float], calibration: dict[str, dict], step: int) -> None:
     """``eval/<policy>/return`` for every policy (``eval/<module>/return_stochastic`` for a module's
-    stochastic policy), ``eval/<module>/value`` and ``eval/<module>/discounted_return``."""
+    stochastic policy), ``eval/<module>/value`` and ``eval/<module>/discounted_return`` (with an arbiter,
+    ``eval/<module>/arbiter_value``, and ``eval/<module>/arbiter_discounted_return`` at its own discount)."""
     for name, ret in returns.items():
         policy, _, kind = name.partition("/")
         logger.log_scalar(eval_key(policy, f"return_{kind}") if kind else eval_key(name), ret, step=step)

@@ -68,6 +68,8 @@ agent:
                              # no head extrapolates to the other modules' actions)
     recent_frames: 0         # n_steps > 1: > 0 starts its windows among the last that many stored steps, so that their
                              # n-step returns are those of the modules' recent policies; 0: the whole buffer
+    gamma: null              # its own discount, the horizon over which it ranks the modules; null: agent.gamma
+                             # (episodic selection keeps a module for a whole episode: 0.999 weighs 1,000 steps)
   calibrate:                 # calibrated mixing values (docs/learner.md): every every_frames frames, each module acts
     every_frames: 0          # alone for `episodes` episodes on the evaluation env, and its bias b_i, the mean of
     episodes: 1              # V_i(x_t) - G_t over them, is subtracted from its V_i in Eq. 2; 0: never (the paper's Eq. 2).
