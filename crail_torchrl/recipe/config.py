@@ -299,8 +299,7 @@ SCHEMA: dict[str, Check] = {
 }
 # keys that a configuration may leave out: the experiment's own, and those read with a default
 OPTIONAL = ("experiment.module", "experiment.mass_change_fraction", "collector.num_envs", "collector.parallel",
-            "collector.workers", "collector.max_seconds", "eval.same_initial_states", "eval.batched", "learner.max_lag",
-            "agent.arbiter.gamma")
+            "collector.workers", "collector.max_seconds", "eval.same_initial_states", "eval.batched", "learner.max_lag")
 
 
 def _leaves(tree: Any, prefix: str = "") -> list[str]:
